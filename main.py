@@ -1,0 +1,875 @@
+"""REINFORCE on MountainCar-v0: a working reproduction of the article
+"Policy Gradient Methods in Reinforcement Learning" (PyTorch, Gymnasium, Optuna, imageio).
+
+Run:   python main.py                      (train, evaluate, save model/model.pth and a video)
+       python main.py --help               (every flag, its default and what it does)
+       python main.py TRAIN=False          (load model/model.pth and evaluate it)
+       python main.py FINETUNE=True        (tune lr and gamma with Optuna, then train with them)
+
+With the default flags a laptop CPU teaches the car to cross the mountain by the Gym criterion
+(a greedy mean return >= -110 on the standard 200-step env) in about a minute. The file follows
+the article's sections in order; every place where it departs from the article's code says why,
+and README.md lists them all.
+"""
+
+import array
+import os
+import pickle
+import random
+import re
+import sys
+import time
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import optuna
+import torch
+import torch.nn as nn
+import torch.optim as optim
+
+# ==========================================================================================
+# 4.1 Setting up the environment and hyperparameters: the flags
+# Edit them here, or override any of them for one run:  python main.py NAME=value ...
+# ==========================================================================================
+
+# The article's flags
+TRAIN = True                  # True: train a policy; False: load MODEL_PATH and evaluate it
+FINETUNE = False              # True: tune lr and gamma with Optuna (4.4) first, save PARAMS_PATH
+SAVE_MODEL = True             # True: write the checkpoint to MODEL_PATH during and after training
+SAVE_VIDEO = True             # True: record one greedy episode of the trained car to VIDEO_PATH
+RENDER_MODE = None            # None: no window; 'human': show greedy episodes in a window
+TRAINING_EPISODES = 100_000   # most training episodes in a run (the run usually stops sooner)
+FINETUNE_TRIALS = 20          # Optuna trials when FINETUNE=True
+GAMMA = 0.999                 # discount factor gamma in G_t = r_t + gamma * G_{t+1}
+LEARNING_RATE = 1e-3          # Adam learning rate of the policy network
+
+# What a real run needs
+SEED = 0                      # seeds python, numpy, torch and the training envs
+DEVICE = 'auto'               # 'auto' (cuda, then mps, then cpu), 'cpu', 'cuda' or 'mps'
+ENV_ID = 'MountainCar-v0'     # the Gymnasium environment
+MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=False and RESUME
+PARAMS_PATH = 'params.pkl'    # tuned hyperparameters: written by FINETUNE, read by LOAD_PARAMS
+VIDEO_PATH = 'model/video.mp4'  # where SAVE_VIDEO writes the mp4
+LOAD_PARAMS = False           # True: train with lr and gamma from PARAMS_PATH, not the flags
+RESUME = False                # True: continue training from the checkpoint at MODEL_PATH
+EVAL_EPISODES = 100           # greedy episodes in each evaluation, on seeds never trained on
+
+# Budgets: training stops at whichever comes first
+MAX_ENV_STEPS = 20_000_000    # most environment steps of training
+MAX_TRAIN_SECONDS = 540.0     # most seconds of training (keeps a default run under 10 minutes)
+STOP_RETURN = -105.0          # stop once an evaluation averages at least this; None: never
+EVAL_INTERVAL = 50_000        # evaluate (and print a line) every this many env steps
+
+# What makes REINFORCE work on MountainCar (each is measured in README.md)
+TRAIN_TIME_LIMIT = 5000       # steps before a training episode is cut off; None: never (article)
+NUM_ENVS = 32                 # environments stepped side by side, one batched forward pass
+EPISODES_PER_UPDATE = 32      # finished episodes in each policy update (the article: 1)
+BASELINE = True               # True: subtract a learned value baseline V(s) from the return
+VALUE_LEARNING_RATE = 1e-3    # Adam learning rate of the value network
+RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
+NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0, std 1
+ENTROPY_COEF = 0.01           # weight of the entropy bonus that keeps the policy exploring
+SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
+HIDDEN_DIM = 128              # units in each hidden layer (the article: 128)
+FINETUNE_STEPS = 1_500_000    # env steps of training in each Optuna trial
+
+# Seeds of the evaluation episodes: far from the training seeds (SEED * 1000 + env index)
+VALIDATION_SEED = 1_000_000   # periodic evaluations during training and Optuna's objective
+TEST_SEED = 2_000_000         # the final evaluation of a run
+
+# Flags whose default is None, with the type of the value they take otherwise
+OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': float}
+RENDER_MODES = (None, 'human')
+DEVICES = ('auto', 'cpu', 'cuda', 'mps')
+UPDATE_CHUNK = 32_768         # steps per forward/backward pass in an update (bounds memory)
+
+
+class UsageError(Exception):
+    """Bad input from the user: main() prints it on one line and exits with status 2."""
+
+
+# ==========================================================================================
+# 3.1 / 4.2 The policy network (and the value network that serves as its baseline)
+# ==========================================================================================
+
+class ObservationScaler(nn.Module):
+    """Maps each observation feature from [low, high] to [-1, 1].
+
+    Position spans 1.8 but velocity only 0.14: unscaled, the network barely sees velocity, the
+    feature that decides which way to push. The bounds are buffers, so they are saved in the
+    state_dict and a loaded model takes raw observations.
+    """
+
+    def __init__(self, low, high):
+        super().__init__()
+        self.register_buffer('center', torch.as_tensor((high + low) / 2, dtype=torch.float32))
+        self.register_buffer('half_range', torch.as_tensor((high - low) / 2, dtype=torch.float32))
+
+    def forward(self, x):
+        return (x - self.center) / self.half_range
+
+
+def make_scaler(state_dim, obs_low=None, obs_high=None):
+    """The scaler for the given bounds; with no bounds, one that leaves observations as they are."""
+    if obs_low is None:
+        obs_low, obs_high = -np.ones(state_dim), np.ones(state_dim)
+    return ObservationScaler(np.asarray(obs_low), np.asarray(obs_high))
+
+
+def init_weights(m):
+    """3.1.3: Xavier (Glorot) uniform weights and zero biases for every linear layer."""
+    if isinstance(m, nn.Linear):
+        nn.init.xavier_uniform_(m.weight)
+        nn.init.constant_(m.bias, 0)
+
+
+class PolicyNetwork(nn.Module):
+    """4.2: pi(a|s; theta), a 3-layer MLP from a raw observation to action probabilities."""
+
+    def __init__(self, state_dim, action_dim, hidden_dim=128, obs_low=None, obs_high=None):
+        super().__init__()
+        self.scale = make_scaler(state_dim, obs_low, obs_high)
+        self.fc1 = nn.Linear(state_dim, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc3 = nn.Linear(hidden_dim, action_dim)
+        self.apply(init_weights)
+
+    def logits(self, x):
+        """f(s; theta), the scores that softmax turns into probabilities."""
+        x = torch.relu(self.fc1(self.scale(x)))
+        x = torch.relu(self.fc2(x))
+        return self.fc3(x)
+
+    def forward(self, x):
+        # pi(a|s) = softmax(f(s; theta))_a
+        return torch.softmax(self.logits(x), dim=-1)
+
+
+class ValueNetwork(nn.Module):
+    """V(s; w) ~ E[G_t | s_t = s] / RETURN_SCALE: the baseline b(s) of REINFORCE with baseline.
+
+    Not in the article. Subtracting any b(s) leaves the policy gradient unbiased, because
+    E[grad log pi(a|s) * b(s)] = b(s) * grad sum_a pi(a|s) = 0, and a good one (the expected
+    return) removes most of the variance: what is left says whether an action did better or
+    worse than usual from that state.
+    """
+
+    def __init__(self, state_dim, hidden_dim=128, obs_low=None, obs_high=None):
+        super().__init__()
+        self.scale = make_scaler(state_dim, obs_low, obs_high)
+        self.fc1 = nn.Linear(state_dim, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc3 = nn.Linear(hidden_dim, 1)
+        self.apply(init_weights)
+
+    def forward(self, x):
+        x = torch.relu(self.fc1(self.scale(x)))
+        x = torch.relu(self.fc2(x))
+        return self.fc3(x).squeeze(-1)
+
+
+# ==========================================================================================
+# 3.2 The reward function: discounted rewards
+# ==========================================================================================
+
+def compute_discounted_rewards(rewards, gamma):
+    """3.2.2: the return G_t = sum_k gamma^k r_{t+k} for every step, in one backward pass.
+
+    The article's update_policy summed the series afresh at every step, O(T^2): minutes for
+    one long early episode. The recurrence below is O(T).
+    """
+    returns = np.empty(len(rewards), dtype=np.float32)
+    cumulative_reward = 0.0
+    for t in reversed(range(len(rewards))):
+        cumulative_reward = rewards[t] + gamma * cumulative_reward  # G_t = r_t + gamma * G_{t+1}
+        returns[t] = cumulative_reward
+    return returns
+
+
+# ==========================================================================================
+# 3.3 / 4.3 The REINFORCE algorithm
+# ==========================================================================================
+
+@dataclass
+class Episode:
+    """One finished episode: observations s_t, actions a_t, rewards r_t, and how it ended."""
+    observations: np.ndarray  # (T, state_dim) float32
+    actions: np.ndarray       # (T,) int64
+    rewards: np.ndarray       # (T,) float32
+    terminated: bool          # True: reached the goal; False: cut off by the time limit
+
+
+class EpisodeRecorder:
+    """The steps of one episode in progress, kept as packed float32 (no Python object per step),
+    so that an episode of tens of thousands of steps costs kilobytes, not megabytes."""
+
+    def __init__(self):
+        self.observations = array.array('f')
+        self.actions = array.array('q')
+        self.rewards = array.array('f')
+
+    def add(self, observation, action, reward):
+        self.observations.extend(observation)
+        self.actions.append(action)
+        self.rewards.append(reward)
+
+    def finish(self, terminated, state_dim):
+        return Episode(
+            observations=np.frombuffer(self.observations, dtype=np.float32).reshape(-1, state_dim),
+            actions=np.frombuffer(self.actions, dtype=np.int64),
+            rewards=np.frombuffer(self.rewards, dtype=np.float32),
+            terminated=terminated,
+        )
+
+
+class REINFORCE:
+    """4.3: Monte-Carlo policy gradient (Williams, 1992), with a learned baseline.
+
+    Each update uses EPISODES_PER_UPDATE finished episodes:
+        grad J(theta) ~ mean over steps of  grad log pi(a_t|s_t) * (G_t - b(s_t))
+    """
+
+    def __init__(self, envs, policy_network, value_network, config, device):
+        self.envs = envs
+        self.policy_network = policy_network
+        self.value_network = value_network
+        self.config = config
+        self.device = device
+        self.gamma = config['GAMMA']
+        self.optimizer = optim.Adam(policy_network.parameters(), lr=config['LEARNING_RATE'])
+        self.value_optimizer = optim.Adam(value_network.parameters(),
+                                          lr=config['VALUE_LEARNING_RATE'])
+        self.state_dim = envs[0].observation_space.shape[0]
+        self.episode = 0           # finished training episodes so far
+        self.env_steps = 0         # training env steps so far
+        self.updates = 0           # policy updates so far
+        self.history = []          # one dict per evaluation
+        self.observations = None   # the current observation of every env
+        self.recorders = None      # the episode in progress in every env
+
+    # --- collecting episodes -------------------------------------------------------------
+
+    def start_envs(self):
+        seed = self.config['SEED']
+        self.observations = np.stack(
+            [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(self.envs)])
+        self.recorders = [EpisodeRecorder() for _ in self.envs]
+
+    @torch.no_grad()
+    def sample_actions(self, observations):
+        # a_t ~ pi(.|s_t) for every env at once: one forward pass for all of them
+        states = torch.from_numpy(observations).to(self.device)
+        action_probs = self.policy_network(states)
+        return torch.multinomial(action_probs, 1).squeeze(1).cpu().numpy()
+
+    def collect_episodes(self, n_episodes):
+        """Steps all envs in lockstep until n_episodes have finished, and returns them.
+
+        Each env starts a new episode as soon as its last one ends, so no env waits for the
+        slowest (early episodes are long-tailed: a random walk takes 45k steps on average).
+        Episodes still running when the batch is full carry on into the next batch; their
+        first steps were sampled by a policy one or more updates older, a small departure from
+        strict on-policy sampling that we accept to keep every env busy.
+        """
+        if self.observations is None:
+            self.start_envs()
+        finished = []
+        while len(finished) < n_episodes:
+            actions = self.sample_actions(self.observations)
+            for i, env in enumerate(self.envs):
+                next_observation, reward, terminated, truncated, _ = env.step(actions[i])
+                self.recorders[i].add(self.observations[i], actions[i], reward)
+                # The article ended episodes on `terminated` only; `truncated` ends them too.
+                if terminated or truncated:
+                    finished.append(self.recorders[i].finish(terminated, self.state_dim))
+                    self.recorders[i] = EpisodeRecorder()
+                    next_observation, _ = env.reset()
+                self.observations[i] = next_observation
+            self.env_steps += len(self.envs)
+        return finished
+
+    # --- the update ----------------------------------------------------------------------
+
+    def update_policy(self, episodes):
+        """One gradient step of the policy (and of the baseline) on a batch of episodes."""
+        observations = torch.from_numpy(np.concatenate([e.observations for e in episodes]))
+        actions = torch.from_numpy(np.concatenate([e.actions for e in episodes]))
+        returns = torch.from_numpy(np.concatenate(
+            [compute_discounted_rewards(e.rewards.tolist(), self.gamma) for e in episodes]))
+        observations, actions, returns = (x.to(self.device) for x in (observations, actions, returns))
+        advantages = self.compute_advantages(observations, returns)
+
+        self.optimizer.zero_grad()
+        self.value_optimizer.zero_grad()
+        n = len(returns)
+        stats = {'entropy': 0.0}
+        # The article kept the autograd graph of every step of an episode alive until its end.
+        # We recompute log pi(a_t|s_t) here in chunks: memory no longer grows with episode length,
+        # and the gradients add up to those of the whole batch.
+        for chunk in torch.split(torch.arange(n, device=self.device), UPDATE_CHUNK):
+            weight = len(chunk) / n
+            log_probs = torch.log_softmax(self.policy_network.logits(observations[chunk]), dim=-1)
+            log_prob = log_probs.gather(1, actions[chunk].unsqueeze(1)).squeeze(1)
+            entropy = -(log_probs.exp() * log_probs).sum(dim=-1).mean()   # H = -sum_a pi log pi
+            # loss = -mean_t[log pi(a_t|s_t) * A_t] - beta * H: its gradient is minus our estimate
+            policy_loss = -(log_prob * advantages[chunk]).mean() - self.config['ENTROPY_COEF'] * entropy
+            (policy_loss * weight).backward()
+            stats['entropy'] += entropy.item() * weight
+            if self.config['BASELINE']:
+                # fit V(s_t) to G_t / RETURN_SCALE by least squares
+                target = returns[chunk] / self.config['RETURN_SCALE']
+                value_loss = ((self.value_network(observations[chunk]) - target) ** 2).mean()
+                (value_loss * weight).backward()
+        self.optimizer.step()
+        if self.config['BASELINE']:
+            self.value_optimizer.step()
+        self.updates += 1
+        return stats
+
+    @torch.no_grad()
+    def compute_advantages(self, observations, returns):
+        advantages = returns.clone()
+        if self.config['BASELINE']:
+            for chunk in torch.split(torch.arange(len(returns), device=self.device), UPDATE_CHUNK):
+                # A_t = G_t - b(s_t)
+                advantages[chunk] -= self.value_network(observations[chunk]) * self.config['RETURN_SCALE']
+        if self.config['NORMALIZE_ADVANTAGES'] and len(advantages) > 1:
+            # A_t <- (A_t - mean(A)) / std(A), across the whole batch: the article standardised
+            # within one episode, which for MountainCar's constant -1 rewards leaves a signal
+            # that depends only on the time step t.
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        return advantages
+
+    # --- the training loop ---------------------------------------------------------------
+
+    def train(self, max_episodes, max_env_steps, max_seconds, save_model=True, quiet=False):
+        """Collect, update, evaluate, checkpoint; stop at a budget or once STOP_RETURN is met."""
+        config = self.config
+        start = time.perf_counter()
+        next_eval = self.env_steps + config['EVAL_INTERVAL']
+        threshold = reward_threshold(config['ENV_ID'])
+        recent = []                 # episodes finished since the last printed line
+        last_line = (start, self.env_steps)
+        try:
+            while True:
+                episodes = self.collect_episodes(config['EPISODES_PER_UPDATE'])
+                self.episode += len(episodes)
+                recent += episodes
+                stats = self.update_policy(episodes)
+                seconds = time.perf_counter() - start
+                out_of_budget = (self.episode >= max_episodes or self.env_steps >= max_env_steps
+                                 or seconds >= max_seconds)
+                if self.env_steps < next_eval and not out_of_budget:
+                    continue
+                next_eval = self.env_steps + config['EVAL_INTERVAL']
+                result = evaluate_policy(self.policy_network, config['ENV_ID'],
+                                         config['EVAL_EPISODES'],
+                                         config['VALIDATION_SEED'] + len(self.history) * config['EVAL_EPISODES'],
+                                         self.device)
+                record = {'episode': self.episode, 'env_steps': self.env_steps,
+                          'seconds': seconds, 'updates': self.updates, **result}
+                self.history.append(record)
+                if not quiet:
+                    rate = (self.env_steps - last_line[1]) / (time.perf_counter() - last_line[0])
+                    print(progress_line(record, recent, rate, stats['entropy']), flush=True)
+                    if threshold is not None and result['mean'] >= threshold and \
+                            all(r['mean'] < threshold for r in self.history[:-1]):
+                        print(f"  first evaluation at or above the env's threshold ({threshold:g}) "
+                              f"after {self.env_steps:,} steps, {seconds:.1f} s")
+                recent, last_line = [], (time.perf_counter(), self.env_steps)
+                if save_model:
+                    self.save_checkpoint(config['MODEL_PATH'])
+                stop = config['STOP_RETURN']
+                if stop is not None and result['mean'] >= stop:
+                    if not quiet:
+                        print(f"Stopping: the evaluation ({result['mean']:.1f}) reached STOP_RETURN ({stop:g})")
+                    break
+                if out_of_budget:
+                    if not quiet:
+                        print("Stopping: the training budget is spent "
+                              "(TRAINING_EPISODES, MAX_ENV_STEPS or MAX_TRAIN_SECONDS)")
+                    break
+        except KeyboardInterrupt:
+            if save_model:
+                self.save_checkpoint(config['MODEL_PATH'])
+                print(f"\nInterrupted: saved the checkpoint to {config['MODEL_PATH']}")
+            raise
+        return self.history
+
+    # --- checkpoints ---------------------------------------------------------------------
+
+    def checkpoint(self):
+        return {
+            'model': self.policy_network.state_dict(),
+            'value_model': self.value_network.state_dict(),
+            'optimizer': self.optimizer.state_dict(),
+            'value_optimizer': self.value_optimizer.state_dict(),
+            'episode': self.episode,
+            'env_steps': self.env_steps,
+            'updates': self.updates,
+            'network': {'state_dim': self.state_dim,
+                        'action_dim': int(self.envs[0].action_space.n),
+                        'hidden_dim': self.config['HIDDEN_DIM']},
+            'config': plain_config(self.config),
+        }
+
+    def save_checkpoint(self, path):
+        atomic_write(path, lambda f: torch.save(self.checkpoint(), f))
+
+    def load_checkpoint(self, path):
+        checkpoint = read_checkpoint(path)
+        if checkpoint['network']['hidden_dim'] != self.config['HIDDEN_DIM']:
+            raise UsageError(f"RESUME: {path} has HIDDEN_DIM={checkpoint['network']['hidden_dim']}; "
+                             f"run with that HIDDEN_DIM or start afresh with RESUME=False")
+        self.policy_network.load_state_dict(checkpoint['model'])
+        self.value_network.load_state_dict(checkpoint['value_model'])
+        self.optimizer.load_state_dict(checkpoint['optimizer'])
+        self.value_optimizer.load_state_dict(checkpoint['value_optimizer'])
+        self.episode = checkpoint['episode']
+        self.env_steps = checkpoint['env_steps']
+        self.updates = checkpoint['updates']
+
+
+def progress_line(record, episodes, steps_per_second, entropy):
+    lengths = [len(e.rewards) for e in episodes]
+    returns = [float(e.rewards.sum()) for e in episodes]
+    success = np.mean([e.terminated for e in episodes]) if episodes else 0.0
+    return (f"steps {record['env_steps']:>10,} | episodes {record['episode']:>6,} | "
+            f"return {np.mean(returns):8.1f} | length {np.mean(lengths):7.0f} | "
+            f"success {success:4.0%} | entropy {entropy:4.2f} | "
+            f"{steps_per_second:7,.0f} steps/s | {record['seconds']:6.1f} s | "
+            f"eval {record['mean']:7.1f} +- {record['std']:5.1f} ({record['success']:4.0%})")
+
+
+# ==========================================================================================
+# Evaluation and video: the standard env (200-step limit, its own reward), greedy actions
+# ==========================================================================================
+
+@torch.no_grad()
+def greedy_actions(policy_network, observations, device):
+    states = torch.as_tensor(observations, dtype=torch.float32, device=device)
+    return policy_network(states).argmax(dim=-1).cpu().numpy()
+
+
+def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'):
+    """Greedy returns of n_episodes episodes, on seeds first_seed, first_seed + 1, ...
+
+    The envs are the unmodified env (its 200-step limit and reward), stepped side by side.
+    """
+    envs = [gym.make(env_id) for _ in range(n_episodes)]
+    observations = np.stack([env.reset(seed=first_seed + i)[0] for i, env in enumerate(envs)])
+    returns = np.zeros(n_episodes)
+    reached_goal = np.zeros(n_episodes, dtype=bool)
+    running = np.ones(n_episodes, dtype=bool)
+    while running.any():
+        indices = np.flatnonzero(running)
+        for i, action in zip(indices, greedy_actions(policy_network, observations[indices], device)):
+            observations[i], reward, terminated, truncated, _ = envs[i].step(action)
+            returns[i] += reward
+            if terminated or truncated:
+                running[i] = False
+                reached_goal[i] = terminated
+    for env in envs:
+        env.close()
+    return {'mean': float(returns.mean()), 'std': float(returns.std()),
+            'success': float(reached_goal.mean()), 'returns': returns.tolist(),
+            'first_seed': first_seed}
+
+
+def reward_threshold(env_id):
+    return gym.spec(env_id).reward_threshold
+
+
+def record_video(policy_network, env_id, path, seed, device='cpu'):
+    """Writes one greedy episode as an mp4 with imageio and returns its number of frames.
+
+    The article's VideoRecorder is gone from Gymnasium 1.x; we render rgb_array frames.
+    """
+    env = gym.make(env_id, render_mode='rgb_array')
+    observation, _ = env.reset(seed=seed)
+    frames = [env.render()]
+    done = False
+    while not done:
+        action = greedy_actions(policy_network, observation[None], device)[0]
+        observation, _, terminated, truncated, _ = env.step(action)
+        frames.append(env.render())
+        done = terminated or truncated
+    fps = env.metadata.get('render_fps', 30)
+    env.close()
+    import imageio.v2 as imageio  # imported here: only a run that records needs ffmpeg
+
+    def write(tmp_path):
+        # macro_block_size=1 keeps the 600x400 frames as they are (ffmpeg would resize them)
+        imageio.mimwrite(tmp_path, frames, fps=fps, macro_block_size=1)
+    atomic_write(path, write, by_name=True)
+    return len(frames)
+
+
+def show_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'):
+    """RENDER_MODE='human': greedy episodes in a window."""
+    env = gym.make(env_id, render_mode='human')
+    for k in range(n_episodes):
+        observation, _ = env.reset(seed=first_seed + k)
+        done, total = False, 0.0
+        while not done:
+            action = greedy_actions(policy_network, observation[None], device)[0]
+            observation, reward, terminated, truncated, _ = env.step(action)
+            total += reward
+            done = terminated or truncated
+        print(f"Shown episode {k}: return {total:.0f}")
+    env.close()
+
+
+# ==========================================================================================
+# 4.4 Optimizing hyperparameters with Optuna
+# ==========================================================================================
+
+class Optimizer:
+    """4.4: an Optuna study over the learning rate and gamma.
+
+    The article reused one network for every trial, so each trial started where the last one
+    stopped; here every trial trains a fresh network from the same seed. Its objective is the
+    greedy mean return of a separate evaluation, not the training return.
+    """
+
+    def __init__(self, config, device, params_path):
+        self.config = config
+        self.device = device
+        self.params_path = params_path
+
+    def objective(self, trial):
+        # suggest_float(..., log=True) replaces the deprecated suggest_loguniform/suggest_uniform.
+        # The ranges are narrower than the article's (1e-5..1e-1, 0.9..0.999): lr above 1e-2
+        # diverges, and gamma below 0.99 sees only ~100 steps ahead in a task that takes 100+.
+        lr = trial.suggest_float('lr', 1e-4, 1e-2, log=True)
+        gamma = trial.suggest_float('gamma', 0.99, 0.9999)
+        config = {**self.config, 'LEARNING_RATE': lr, 'GAMMA': gamma, 'STOP_RETURN': None}
+        trainer = build_trainer(config, self.device)
+        trainer.train(max_episodes=config['TRAINING_EPISODES'], max_env_steps=config['FINETUNE_STEPS'],
+                      max_seconds=config['MAX_TRAIN_SECONDS'], save_model=False, quiet=True)
+        close_envs(trainer.envs)
+        result = evaluate_policy(trainer.policy_network, config['ENV_ID'], config['EVAL_EPISODES'],
+                                 config['VALIDATION_SEED'], self.device)
+        print(f"Trial {trial.number}: lr={lr:.2e} gamma={gamma:.5f} -> greedy mean return "
+              f"{result['mean']:.1f} after {trainer.env_steps:,} steps", flush=True)
+        return result['mean']
+
+    def optimize(self, n_trials=100, save_params=True):
+        print(f"Optimizing hyperparameters: {n_trials} trials of {self.config['FINETUNE_STEPS']:,} steps")
+        sampler = optuna.samplers.TPESampler(seed=self.config['SEED'])
+        study = optuna.create_study(direction='maximize', sampler=sampler)
+        study.optimize(self.objective, n_trials=n_trials)
+        best_params = dict(study.best_params)
+        print(f"Best trial {study.best_trial.number}: {best_params}, "
+              f"greedy mean return {study.best_value:.1f}")
+        if save_params:
+            save_params_file(self.params_path, best_params)
+            print(f"Saved parameters to {self.params_path}")
+        return best_params
+
+
+def choose_hyperparameters(config, tuned_params=None):
+    """lr and gamma for the training run: freshly tuned, loaded from PARAMS_PATH, or the flags."""
+    if tuned_params is not None:
+        params, source = tuned_params, 'the study just run'
+    elif config['LOAD_PARAMS']:
+        params, source = load_params(config['PARAMS_PATH']), config['PARAMS_PATH']
+    else:
+        params, source = {'lr': config['LEARNING_RATE'], 'gamma': config['GAMMA']}, 'the flags'
+    print(f"Training with lr={params['lr']:.3g}, gamma={params['gamma']:.5g} (from {source})")
+    return {**config, 'LEARNING_RATE': float(params['lr']), 'GAMMA': float(params['gamma'])}
+
+
+# ==========================================================================================
+# Plumbing: flags, device, seeding, files. Nothing here is reinforcement learning.
+# ==========================================================================================
+
+def default_config():
+    """The flags as defined at the top of this file, as a dict NAME -> value."""
+    return {name: value for name, value in globals().items()
+            if re.fullmatch(r'[A-Z][A-Z0-9_]*', name) and name not in NOT_FLAGS}
+
+
+NOT_FLAGS = {'OPTIONAL_FLAGS', 'RENDER_MODES', 'DEVICES', 'UPDATE_CHUNK', 'NOT_FLAGS'}
+
+
+def flag_comments():
+    """NAME -> the comment on its line at the top of this file (for --help)."""
+    with open(__file__, encoding='utf-8') as f:
+        return dict(re.findall(r"^([A-Z][A-Z0-9_]*) = .*?# (.*)$", f.read(), flags=re.M))
+
+
+def parse_value(name, text, default):
+    """Turns the text of NAME=text into the type of the flag's default."""
+    kind = OPTIONAL_FLAGS.get(name, type(default))
+    if text == 'None' and (name in OPTIONAL_FLAGS or default is None):
+        return None
+    try:
+        if kind is bool:
+            if text.lower() in ('true', '1', 'yes'):
+                return True
+            if text.lower() in ('false', '0', 'no'):
+                return False
+            raise ValueError
+        if kind is int:
+            return int(text.replace('_', ''))
+        if kind is float:
+            return float(text.replace('_', ''))
+        return text.strip("'\"")
+    except ValueError:
+        example = {bool: 'True or False', int: 'an integer', float: 'a number'}[kind]
+        raise UsageError(f"{name}={text}: expected {example}"
+                         + (" or None" if name in OPTIONAL_FLAGS else "")) from None
+
+
+def parse_flags(argv):
+    """The config for this run: the defaults, overridden by NAME=value arguments."""
+    config = default_config()
+    for arg in argv:
+        name, sep, text = arg.partition('=')
+        if not sep:
+            raise UsageError(f"'{arg}': flags are given as NAME=value, e.g. TRAIN=False "
+                             "(python main.py --help lists them)")
+        if name not in config:
+            raise UsageError(f"unknown flag '{name}' (python main.py --help lists the flags)")
+        config[name] = parse_value(name, text, config[name])
+    check_config(config)
+    return config
+
+
+def check_config(config):
+    """Refuses values that would fail later, before any work is done."""
+    def require(ok, message):
+        if not ok:
+            raise UsageError(message)
+    require(config['RENDER_MODE'] in RENDER_MODES,
+            f"RENDER_MODE={config['RENDER_MODE']}: use None or 'human'")
+    require(config['DEVICE'] in DEVICES, f"DEVICE={config['DEVICE']}: use one of {', '.join(DEVICES)}")
+    require(0 < config['GAMMA'] <= 1, f"GAMMA={config['GAMMA']}: must be in (0, 1]")
+    for name in ('LEARNING_RATE', 'VALUE_LEARNING_RATE', 'RETURN_SCALE'):
+        require(config[name] > 0, f"{name}={config[name]}: must be > 0")
+    for name in ('NUM_ENVS', 'EPISODES_PER_UPDATE', 'EVAL_EPISODES', 'EVAL_INTERVAL', 'HIDDEN_DIM',
+                 'TRAINING_EPISODES', 'MAX_ENV_STEPS', 'FINETUNE_TRIALS', 'FINETUNE_STEPS'):
+        require(config[name] >= 1, f"{name}={config[name]}: must be at least 1")
+    require(config['ENTROPY_COEF'] >= 0, f"ENTROPY_COEF={config['ENTROPY_COEF']}: must be >= 0")
+    require(config['MAX_TRAIN_SECONDS'] > 0, f"MAX_TRAIN_SECONDS={config['MAX_TRAIN_SECONDS']}: must be > 0")
+    require(config['TRAIN_TIME_LIMIT'] is None or config['TRAIN_TIME_LIMIT'] >= 1,
+            f"TRAIN_TIME_LIMIT={config['TRAIN_TIME_LIMIT']}: must be at least 1, or None")
+    require(config['SEED'] >= 0, f"SEED={config['SEED']}: must be >= 0")
+    try:
+        spec = gym.spec(config['ENV_ID'])
+    except gym.error.Error:
+        raise UsageError(f"ENV_ID={config['ENV_ID']}: not a registered Gymnasium env") from None
+    require(spec.id.startswith('MountainCar-'),
+            f"ENV_ID={config['ENV_ID']}: this script is written for MountainCar-v0 (discrete actions)")
+
+
+def help_text():
+    comments = flag_comments()
+    lines = ["usage: python main.py [NAME=value ...]", "",
+             "Trains REINFORCE on MountainCar-v0 (see README.md). Flags, with their defaults:"]
+    for name, value in default_config().items():
+        lines.append(f"  {name + '=' + repr(value):<34} {comments.get(name, '')}")
+    return "\n".join(lines)
+
+
+def plain_config(config):
+    """The config as plain Python types, as torch.load(weights_only=True) reads them."""
+    return {k: v for k, v in config.items() if v is None or isinstance(v, (bool, int, float, str))}
+
+
+def choose_device(name):
+    if name == 'auto':
+        if torch.cuda.is_available():
+            name = 'cuda'
+        elif torch.backends.mps.is_available():
+            name = 'mps'
+        else:
+            name = 'cpu'
+    elif name == 'cuda' and not torch.cuda.is_available():
+        raise UsageError("DEVICE=cuda: no CUDA device here; use DEVICE=auto or DEVICE=cpu")
+    elif name == 'mps' and not torch.backends.mps.is_available():
+        raise UsageError("DEVICE=mps: no Apple MPS device here; use DEVICE=auto or DEVICE=cpu")
+    return torch.device(name)
+
+
+def seed_everything(seed):
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def make_training_envs(config):
+    # TRAIN_TIME_LIMIT replaces the 200-step limit during training only: within 200 steps a
+    # random policy never reaches the flag, so every return is -200 and there is nothing to learn.
+    limit = config['TRAIN_TIME_LIMIT']
+    return [gym.make(config['ENV_ID'], max_episode_steps=-1 if limit is None else limit)
+            for _ in range(config['NUM_ENVS'])]
+
+
+def close_envs(envs):
+    for env in envs:
+        env.close()
+
+
+def build_networks(config, env, device):
+    state_dim = env.observation_space.shape[0]
+    bounds = (env.observation_space.low, env.observation_space.high) if config['SCALE_OBS'] else (None, None)
+    policy = PolicyNetwork(state_dim, int(env.action_space.n), config['HIDDEN_DIM'], *bounds)
+    value = ValueNetwork(state_dim, config['HIDDEN_DIM'], *bounds)
+    return policy.to(device), value.to(device)
+
+
+def build_trainer(config, device):
+    seed_everything(config['SEED'])
+    envs = make_training_envs(config)
+    policy, value = build_networks(config, envs[0], device)
+    return REINFORCE(envs, policy, value, config, device)
+
+
+def atomic_write(path, write, by_name=False):
+    """Writes path through a temporary file in the same folder, then renames it into place:
+    an interrupted write never leaves a half-written file, nor harms the old one."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    root, ext = os.path.splitext(os.path.basename(path))
+    tmp_path = os.path.join(folder, f".{root}.tmp{os.getpid()}{ext}")
+    try:
+        if by_name:
+            write(tmp_path)
+        else:
+            with open(tmp_path, 'wb') as f:
+                write(f)
+        os.replace(tmp_path, path)
+    finally:
+        if os.path.exists(tmp_path):
+            os.remove(tmp_path)
+
+
+def read_checkpoint(path):
+    if not os.path.isfile(path):
+        raise UsageError(f"MODEL_PATH={path}: no such file; train one first (TRAIN=True)")
+    try:
+        checkpoint = torch.load(path, map_location='cpu', weights_only=True)
+        checkpoint['model'], checkpoint['network']['hidden_dim']
+    except Exception as e:  # any unreadable or foreign file is the user's input, not our bug
+        raise UsageError(f"MODEL_PATH={path}: not a checkpoint written by main.py "
+                         f"({type(e).__name__})") from None
+    return checkpoint
+
+
+def load_policy(path):
+    """The PolicyNetwork saved at path, in eval mode, on the CPU; its forward takes raw observations."""
+    checkpoint = read_checkpoint(path)
+    policy = PolicyNetwork(**checkpoint['network'])
+    try:
+        policy.load_state_dict(checkpoint['model'])
+    except RuntimeError:
+        raise UsageError(f"MODEL_PATH={path}: its weights do not fit a PolicyNetwork") from None
+    return policy.eval()
+
+
+class RefuseEveryClass(pickle.Unpickler):
+    """A params file holds a dict of numbers; a pickle that names any class could run code."""
+
+    def find_class(self, module, name):
+        raise pickle.UnpicklingError(f"refused to load {module}.{name}")
+
+
+def load_params(path):
+    """The hyperparameter dict in a params file, e.g. {'lr': 0.001, 'gamma': 0.999}."""
+    if not os.path.isfile(path):
+        raise UsageError(f"PARAMS_PATH={path}: no such file; write one with FINETUNE=True")
+    try:
+        with open(path, 'rb') as f:
+            params = RefuseEveryClass(f).load()
+    except Exception as e:
+        raise UsageError(f"PARAMS_PATH={path}: not a params file ({e})") from None
+    ok = (isinstance(params, dict) and
+          all(isinstance(params.get(k), (int, float)) and not isinstance(params.get(k), bool)
+              for k in ('lr', 'gamma')))
+    if not ok or not (params['lr'] > 0 and 0 < params['gamma'] <= 1):
+        raise UsageError(f"PARAMS_PATH={path}: expected a dict with 'lr' > 0 and 0 < 'gamma' <= 1")
+    return params
+
+
+def save_params_file(path, params):
+    atomic_write(path, lambda f: pickle.dump({k: float(v) for k, v in params.items()}, f))
+
+
+# ==========================================================================================
+# 4.5 Running the training process
+# ==========================================================================================
+
+def run(config):
+    """Does what the flags ask, and returns a summary dict (the benchmarks read it)."""
+    device = choose_device(config['DEVICE'])
+    print(f"Device: {device}")
+    # Check the files this run will read before doing any work.
+    if not config['TRAIN'] or config['RESUME']:
+        read_checkpoint(config['MODEL_PATH'])
+    if config['LOAD_PARAMS'] and not config['FINETUNE']:
+        load_params(config['PARAMS_PATH'])
+
+    tuned = None
+    if config['FINETUNE']:
+        tuned = Optimizer(config, device, config['PARAMS_PATH']).optimize(config['FINETUNE_TRIALS'])
+    summary = {'config': plain_config(config)}
+    if config['TRAIN']:
+        config = choose_hyperparameters(config, tuned)
+        trainer = build_trainer(config, device)
+        if config['RESUME']:
+            trainer.load_checkpoint(config['MODEL_PATH'])
+            print(f"Resuming from {config['MODEL_PATH']}: {trainer.episode:,} episodes, "
+                  f"{trainer.env_steps:,} steps")
+        print(f"Training on {config['NUM_ENVS']} x {config['ENV_ID']} "
+              f"(training time limit {config['TRAIN_TIME_LIMIT']} steps), "
+              f"{config['EPISODES_PER_UPDATE']} episodes per update")
+        started = time.perf_counter()
+        summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
+                                           config['MAX_TRAIN_SECONDS'], save_model=config['SAVE_MODEL'])
+        summary['train_seconds'] = time.perf_counter() - started
+        summary['env_steps'] = trainer.env_steps
+        close_envs(trainer.envs)
+        if config['SAVE_MODEL']:
+            print(f"Saved model to {config['MODEL_PATH']}")
+        policy = trainer.policy_network.eval()
+    else:
+        policy = load_policy(config['MODEL_PATH']).to(device)
+        print(f"Loaded model from {config['MODEL_PATH']}")
+
+    result = evaluate_policy(policy, config['ENV_ID'], config['EVAL_EPISODES'], config['TEST_SEED'], device)
+    summary['evaluation'] = result
+    threshold = reward_threshold(config['ENV_ID'])
+    verdict = ("meets" if result['mean'] >= threshold else "does NOT meet")
+    print(f"Evaluation: greedy mean return {result['mean']:.2f} +- {result['std']:.2f} over "
+          f"{config['EVAL_EPISODES']} episodes (seeds {config['TEST_SEED']}..."
+          f"{config['TEST_SEED'] + config['EVAL_EPISODES'] - 1}), success {result['success']:.0%}: "
+          f"{verdict} the {config['ENV_ID']} threshold of {threshold:g}")
+    if config['RENDER_MODE'] == 'human':
+        show_policy(policy, config['ENV_ID'], 3, config['TEST_SEED'], device)
+    if config['SAVE_VIDEO']:
+        frames = record_video(policy, config['ENV_ID'], config['VIDEO_PATH'], config['TEST_SEED'], device)
+        summary['video_frames'] = frames
+        print(f"Saved video of one greedy episode ({frames} frames) to {config['VIDEO_PATH']}")
+    return summary
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ('-h', '--help', 'help') for a in argv):
+        print(help_text())
+        return 0
+    try:
+        run(parse_flags(argv))
+    except UsageError as e:
+        print(f"main.py: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
