@@ -66,7 +66,7 @@ TRAIN_TIME_LIMIT = 5000       # steps before a training episode is cut off; None
 NUM_ENVS = 32                 # environments stepped side by side, one batched forward pass
 EPISODES_PER_UPDATE = 32      # finished episodes in each policy update (the article: 1)
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
-VALUE_LEARNING_RATE = 1e-3    # Adam learning rate of the value network
+VALUE_LEARNING_RATE = 3e-3    # Adam learning rate of the value network
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
 NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0, std 1
 ENTROPY_COEF = 0.01           # weight of the entropy bonus that keeps the policy exploring
@@ -805,6 +805,9 @@ def save_params_file(path, params):
 def run(config):
     """Does what the flags ask, and returns a summary dict (the benchmarks read it)."""
     device = choose_device(config['DEVICE'])
+    # A 2x128 MLP on batches of 32 gains nothing from more CPU threads; one thread also keeps a
+    # run reproducible and leaves the other cores to other runs.
+    torch.set_num_threads(1)
     print(f"Device: {device}")
     # Check the files this run will read before doing any work.
     if not config['TRAIN'] or config['RESUME']:

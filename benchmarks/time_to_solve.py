@@ -1,0 +1,69 @@
+"""Time to solve: the default run for SEED=0..4, and its model on 1,000 held-out starts.
+
+    python benchmarks/time_to_solve.py [SEEDS=0,1,2,3,4] [NAME=value ...]
+
+For each seed it runs main.py's default configuration (no video, model under /tmp) and
+reports the env steps and wall time until a periodic evaluation first met the env's
+threshold (-110), the steps and time when the run stopped, and the greedy mean return of
+the saved model over 1,000 starts from seeds that neither training nor any evaluation used.
+Extra NAME=value arguments are passed to main.py, so the same script measures any variant.
+"""
+import os
+import statistics
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
+import main  # noqa: E402
+
+HELDOUT_SEED = 3_000_000   # neither training (SEED * 1000 + i) nor VALIDATION_SEED / TEST_SEED
+HELDOUT_EPISODES = 1000
+
+
+def solve_one(seed, extra):
+    folder = tempfile.mkdtemp(prefix=f'time_to_solve_{seed}_')
+    config = main.parse_flags([f'SEED={seed}', 'SAVE_VIDEO=False',
+                               f'MODEL_PATH={folder}/model.pth', *extra])
+    summary = main.run(config)
+    threshold = main.reward_threshold(config['ENV_ID'])
+    first = next((r for r in summary['history'] if r['mean'] >= threshold), None)
+    policy = main.load_policy(config['MODEL_PATH'])
+    heldout = main.evaluate_policy(policy, config['ENV_ID'], HELDOUT_EPISODES, HELDOUT_SEED)
+    return {'seed': seed,
+            'first_steps': first and first['env_steps'], 'first_seconds': first and first['seconds'],
+            'steps': summary['env_steps'], 'seconds': summary['train_seconds'],
+            'heldout_mean': heldout['mean'], 'heldout_success': heldout['success']}
+
+
+def describe(values, fmt):
+    values = [v for v in values if v is not None]
+    if not values:
+        return 'n/a'
+    return f"median {fmt(statistics.median(values))}, range {fmt(min(values))} .. {fmt(max(values))}"
+
+
+def main_benchmark(argv):
+    seeds = [0, 1, 2, 3, 4]
+    extra = []
+    for arg in argv:
+        if arg.startswith('SEEDS='):
+            seeds = [int(s) for s in arg[len('SEEDS='):].split(',')]
+        else:
+            extra.append(arg)
+    rows = [solve_one(seed, extra) for seed in seeds]
+    print("\nseed | steps to first eval >= -110 | seconds | steps at stop | seconds | held-out mean (1000) | success")
+    for r in rows:
+        first_steps = f"{r['first_steps']:,}" if r['first_steps'] else 'never'
+        first_seconds = f"{r['first_seconds']:.1f}" if r['first_seconds'] else '-'
+        print(f"{r['seed']} | {first_steps} | {first_seconds} | {r['steps']:,} | {r['seconds']:.1f} | "
+              f"{r['heldout_mean']:.2f} | {r['heldout_success']:.1%}")
+    print(f"steps to first -110: {describe([r['first_steps'] for r in rows], lambda v: f'{v / 1e6:.2f}M')}")
+    print(f"seconds to first -110: {describe([r['first_seconds'] for r in rows], lambda v: f'{v:.0f} s')}")
+    print(f"seconds of training: {describe([r['seconds'] for r in rows], lambda v: f'{v:.0f} s')}")
+    print(f"held-out greedy mean return: {describe([r['heldout_mean'] for r in rows], lambda v: f'{v:.2f}')}")
+    solved = sum(r['heldout_mean'] >= -110 for r in rows)
+    print(f"seeds whose held-out mean >= -110: {solved} of {len(rows)}")
+
+
+if __name__ == '__main__':
+    main_benchmark(sys.argv[1:])
