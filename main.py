@@ -82,7 +82,8 @@ TEST_SEED = 2_000_000         # the final evaluation of a run
 OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': float}
 RENDER_MODES = (None, 'human')
 DEVICES = ('auto', 'cpu', 'cuda', 'mps')
-UPDATE_CHUNK = 32_768         # steps per forward/backward pass in an update (bounds memory)
+# Steps per forward/backward pass in an update: bounds the memory an update needs.
+UPDATE_CHUNK = 32_768
 
 
 class UsageError(Exception):
@@ -223,6 +224,17 @@ class EpisodeRecorder:
         )
 
 
+def reinforce_loss(policy_network, observations, actions, advantages, entropy_coef):
+    """The loss whose gradient is minus the REINFORCE estimate (3.3.1), and the mean entropy.
+
+    loss = -mean_t[ log pi(a_t|s_t) * A_t ] - beta * H,  with  H = -sum_a pi(a|s) log pi(a|s)
+    """
+    log_probs = torch.log_softmax(policy_network.logits(observations), dim=-1)
+    log_prob = log_probs.gather(1, actions.unsqueeze(1)).squeeze(1)   # log pi(a_t|s_t)
+    entropy = -(log_probs.exp() * log_probs).sum(dim=-1).mean()
+    return -(log_prob * advantages).mean() - entropy_coef * entropy, entropy
+
+
 class REINFORCE:
     """4.3: Monte-Carlo policy gradient (Williams, 1992), with a learned baseline.
 
@@ -309,11 +321,8 @@ class REINFORCE:
         # and the gradients add up to those of the whole batch.
         for chunk in torch.split(torch.arange(n, device=self.device), UPDATE_CHUNK):
             weight = len(chunk) / n
-            log_probs = torch.log_softmax(self.policy_network.logits(observations[chunk]), dim=-1)
-            log_prob = log_probs.gather(1, actions[chunk].unsqueeze(1)).squeeze(1)
-            entropy = -(log_probs.exp() * log_probs).sum(dim=-1).mean()   # H = -sum_a pi log pi
-            # loss = -mean_t[log pi(a_t|s_t) * A_t] - beta * H: its gradient is minus our estimate
-            policy_loss = -(log_prob * advantages[chunk]).mean() - self.config['ENTROPY_COEF'] * entropy
+            policy_loss, entropy = reinforce_loss(self.policy_network, observations[chunk], actions[chunk],
+                                                  advantages[chunk], self.config['ENTROPY_COEF'])
             (policy_loss * weight).backward()
             stats['entropy'] += entropy.item() * weight
             if self.config['BASELINE']:
@@ -585,19 +594,15 @@ def choose_hyperparameters(config, tuned_params=None):
 # Plumbing: flags, device, seeding, files. Nothing here is reinforcement learning.
 # ==========================================================================================
 
-def default_config():
-    """The flags as defined at the top of this file, as a dict NAME -> value."""
-    return {name: value for name, value in globals().items()
-            if re.fullmatch(r'[A-Z][A-Z0-9_]*', name) and name not in NOT_FLAGS}
-
-
-NOT_FLAGS = {'OPTIONAL_FLAGS', 'RENDER_MODES', 'DEVICES', 'UPDATE_CHUNK', 'NOT_FLAGS'}
-
-
 def flag_comments():
-    """NAME -> the comment on its line at the top of this file (for --help)."""
+    """NAME -> comment, for every flag: a flag is a line `NAME = value  # comment` of this file."""
     with open(__file__, encoding='utf-8') as f:
         return dict(re.findall(r"^([A-Z][A-Z0-9_]*) = .*?# (.*)$", f.read(), flags=re.M))
+
+
+def default_config():
+    """The flags as defined at the top of this file, as a dict NAME -> value."""
+    return {name: globals()[name] for name in flag_comments()}
 
 
 def parse_value(name, text, default):

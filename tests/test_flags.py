@@ -1,0 +1,76 @@
+"""The flag parser: NAME=value typed by the default, --help, and refusals with exit status 2."""
+import os
+
+import pytest
+
+import main
+from conftest import run_main
+
+
+def test_defaults_are_the_flags_at_the_top_of_the_file():
+    config = main.parse_flags([])
+    assert config['TRAIN'] is True and config['FINETUNE'] is False
+    assert config['GAMMA'] == main.GAMMA and config['MODEL_PATH'] == 'model/model.pth'
+    assert 'UPDATE_CHUNK' not in config and 'OPTIONAL_FLAGS' not in config
+
+
+def test_values_are_typed_by_the_default():
+    config = main.parse_flags(['TRAIN=False', 'GAMMA=1', 'LEARNING_RATE=3e-4', 'NUM_ENVS=8',
+                               'MODEL_PATH=/tmp/x.pth', 'TRAIN_TIME_LIMIT=None', 'STOP_RETURN=-100',
+                               'RENDER_MODE=human', 'MAX_ENV_STEPS=1_000', 'SAVE_VIDEO=false'])
+    assert config['TRAIN'] is False and config['SAVE_VIDEO'] is False
+    assert config['GAMMA'] == 1.0 and isinstance(config['GAMMA'], float)
+    assert config['LEARNING_RATE'] == 3e-4
+    assert config['NUM_ENVS'] == 8 and isinstance(config['NUM_ENVS'], int)
+    assert config['MODEL_PATH'] == '/tmp/x.pth'
+    assert config['TRAIN_TIME_LIMIT'] is None and config['STOP_RETURN'] == -100.0
+    assert config['RENDER_MODE'] == 'human' and config['MAX_ENV_STEPS'] == 1000
+    assert main.parse_flags(['RENDER_MODE=None', 'TRAIN_TIME_LIMIT=200'])['TRAIN_TIME_LIMIT'] == 200
+
+
+@pytest.mark.parametrize('arg, words', [
+    ('FOO=1', 'unknown flag'),
+    ('TRAIN', 'NAME=value'),
+    ('GAMMA=abc', 'GAMMA=abc'),
+    ('NUM_ENVS=2.5', 'NUM_ENVS'),
+    ('TRAIN=maybe', 'True or False'),
+    ('GAMMA=None', 'GAMMA'),
+    ('GAMMA=1.5', '(0, 1]'),
+    ('NUM_ENVS=0', 'at least 1'),
+    ('DEVICE=tpu', 'DEVICE'),
+    ('RENDER_MODE=rgb', 'RENDER_MODE'),
+    ('ENV_ID=NoSuchEnv-v9', 'ENV_ID'),
+    ('TRAIN_TIME_LIMIT=0', 'TRAIN_TIME_LIMIT'),
+])
+def test_bad_flags_are_refused(arg, words):
+    with pytest.raises(main.UsageError, match=None) as error:
+        main.parse_flags([arg])
+    assert words in str(error.value)
+
+
+def test_help_lists_every_flag_with_its_default_and_comment(tmp_path):
+    result = run_main(['--help'], tmp_path)
+    assert result.returncode == 0
+    for name, value in main.default_config().items():
+        line = next(l for l in result.stdout.splitlines() if l.strip().startswith(name + '='))
+        assert repr(value) in line
+        assert len(line.split(None, 1)[1]) > 5, f"{name} has no comment"
+    assert os.listdir(tmp_path) == []
+
+
+def test_bad_input_exits_2_with_one_line_before_any_work(tmp_path):
+    result = run_main(['LEARNING_RATE=fast'], tmp_path)
+    assert result.returncode == 2
+    assert result.stderr.strip().count('\n') == 0
+    assert 'LEARNING_RATE=fast' in result.stderr
+    assert result.stdout == ''
+    assert os.listdir(tmp_path) == []
+
+
+def test_unavailable_device_is_refused():
+    import torch
+    if torch.cuda.is_available():
+        pytest.skip('this machine has CUDA')
+    with pytest.raises(main.UsageError, match='DEVICE=cuda'):
+        main.choose_device('cuda')
+    assert main.choose_device('auto').type in ('cpu', 'mps')

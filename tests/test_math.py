@@ -1,0 +1,132 @@
+"""The math: returns against the formula, and the loss's gradient against an exact policy gradient."""
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+import main
+
+
+@pytest.mark.parametrize('gamma', [0.0, 0.5, 0.99, 1.0])
+def test_discounted_rewards_match_the_formula(gamma):
+    rewards = np.random.default_rng(0).normal(size=50).tolist()
+    got = main.compute_discounted_rewards(rewards, gamma)
+    # G_t = sum_{k >= 0} gamma^k r_{t+k}, summed directly
+    want = [sum(gamma ** k * rewards[t + k] for k in range(len(rewards) - t)) for t in range(len(rewards))]
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_discounted_rewards_of_mountaincar_steps():
+    # constant -1 rewards: G_t = -(1 - gamma^(T - t)) / (1 - gamma)
+    T, gamma = 300, 0.999
+    got = main.compute_discounted_rewards([-1.0] * T, gamma)
+    want = [-(1 - gamma ** (T - t)) / (1 - gamma) for t in range(T)]
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert main.compute_discounted_rewards([], gamma).shape == (0,)
+
+
+# A two-step problem small enough to enumerate: start state s0; the first action a0 leads to
+# one of three states; the second action ends the episode. Rewards depend on state and action.
+S0 = torch.tensor([0.3, -0.2])
+NEXT_STATES = torch.tensor([[1.0, 0.5], [-0.7, 0.2], [0.1, -0.9]])
+REWARD_0 = torch.tensor([1.0, -0.5, 0.2])                    # r(s0, a0)
+REWARD_1 = torch.tensor([[0.0, 2.0, -1.0], [1.5, -2.0, 0.3], [-0.4, 0.8, 1.2]])  # r(s1(a0), a1)
+
+
+def exact_objective(policy):
+    """J(theta) = sum over all 9 trajectories of p(tau) * R(tau), computed exactly."""
+    p0 = policy(S0[None])[0]
+    p1 = policy(NEXT_STATES)
+    J = 0.0
+    for a0, a1 in itertools.product(range(3), range(3)):
+        J = J + p0[a0] * p1[a0, a1] * (REWARD_0[a0] + REWARD_1[a0, a1])
+    return J
+
+
+def sampled_batch(policy, n, generator):
+    """n sampled trajectories as REINFORCE sees them: states, actions, returns G_t (gamma = 1)."""
+    with torch.no_grad():
+        a0 = torch.multinomial(policy(S0[None]).expand(n, 3), 1, generator=generator).squeeze(1)
+        s1 = NEXT_STATES[a0]
+        a1 = torch.multinomial(policy(s1), 1, generator=generator).squeeze(1)
+    r0, r1 = REWARD_0[a0], REWARD_1[a0, a1]
+    states = torch.cat([S0.expand(n, 2), s1])
+    actions = torch.cat([a0, a1])
+    returns = []
+    for rewards in zip(r0.tolist(), r1.tolist()):
+        returns.append(main.compute_discounted_rewards(list(rewards), 1.0))
+    returns = torch.from_numpy(np.stack(returns))            # (n, 2): G_0, G_1
+    return states, actions, torch.cat([returns[:, 0], returns[:, 1]])
+
+
+def flat_grad(scalar, params):
+    return torch.cat([g.flatten() for g in torch.autograd.grad(scalar, params)])
+
+
+def test_reinforce_loss_gradient_matches_the_exact_policy_gradient():
+    torch.manual_seed(0)
+    policy = main.PolicyNetwork(2, 3, hidden_dim=16)
+    params = list(policy.parameters())
+    exact = flat_grad(exact_objective(policy), params)
+
+    n = 200_000
+    states, actions, returns = sampled_batch(policy, n, torch.Generator().manual_seed(1))
+    loss, _ = main.reinforce_loss(policy, states, actions, returns, entropy_coef=0.0)
+    # The loss is a mean over the 2n steps; the policy gradient is a sum over the 2 steps of a
+    # trajectory, averaged over trajectories. So grad J ~ -2 * grad loss.
+    estimate = -2 * flat_grad(loss, params)
+
+    cosine = torch.nn.functional.cosine_similarity(estimate, exact, dim=0)
+    assert cosine > 0.99
+    assert torch.linalg.norm(estimate - exact) < 0.05 * torch.linalg.norm(exact)
+
+
+def test_entropy_term_is_the_mean_entropy():
+    torch.manual_seed(0)
+    policy = main.PolicyNetwork(2, 3, hidden_dim=8)
+    states = torch.randn(5, 2)
+    probs = policy(states)
+    want = -(probs * probs.log()).sum(dim=1).mean()
+    loss, entropy = main.reinforce_loss(policy, states, torch.zeros(5, dtype=torch.long),
+                                        torch.zeros(5), entropy_coef=0.5)
+    assert torch.isclose(entropy, want)
+    assert torch.isclose(loss, -0.5 * want)
+
+
+def test_advantages_subtract_the_baseline_and_normalize(tiny):
+    config = main.parse_flags(tiny)
+    trainer = main.build_trainer(config, torch.device('cpu'))
+    observations = torch.randn(64, 2) * torch.tensor([0.5, 0.03]) + torch.tensor([-0.5, 0.0])
+    returns = -torch.arange(64, dtype=torch.float32)
+    with torch.no_grad():
+        baseline = trainer.value_network(observations) * config['RETURN_SCALE']
+    raw = returns - baseline
+    got = trainer.compute_advantages(observations, returns)
+    np.testing.assert_allclose(got, (raw - raw.mean()) / (raw.std() + 1e-8), rtol=1e-4, atol=1e-5)
+    trainer.config = {**config, 'BASELINE': False, 'NORMALIZE_ADVANTAGES': False}
+    assert torch.equal(trainer.compute_advantages(observations, returns), returns)
+
+
+def test_policy_takes_raw_observations_and_returns_probabilities():
+    low, high = np.array([-1.2, -0.07]), np.array([0.6, 0.07])
+    policy = main.PolicyNetwork(2, 3, 128, low, high)
+    probs = policy(torch.tensor([[-0.5, 0.0], [0.5, 0.07], [-1.2, -0.07]]))
+    assert probs.shape == (3, 3)
+    torch.testing.assert_close(probs.sum(dim=1), torch.ones(3))
+    # the scaler maps the bounds of the observation space to -1 and 1
+    torch.testing.assert_close(policy.scale(torch.tensor(np.stack([low, high]), dtype=torch.float32)),
+                               torch.tensor([[-1.0, -1.0], [1.0, 1.0]]))
+
+
+def test_update_is_the_same_in_chunks(tiny, monkeypatch):
+    """Splitting a long batch into chunks leaves the update as it is (gradient accumulation)."""
+    def one_update(chunk):
+        monkeypatch.setattr(main, 'UPDATE_CHUNK', chunk)
+        trainer = main.build_trainer(main.parse_flags(tiny), torch.device('cpu'))
+        rng = np.random.default_rng(0)
+        episodes = [main.Episode(rng.normal(size=(T, 2)).astype(np.float32), rng.integers(0, 3, T),
+                                 -np.ones(T, dtype=np.float32), True) for T in (700, 300, 1000)]
+        trainer.update_policy(episodes)
+        return torch.cat([p.detach().flatten() for p in trainer.policy_network.parameters()])
+    torch.testing.assert_close(one_update(256), one_update(1 << 20), rtol=1e-5, atol=1e-6)

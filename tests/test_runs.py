@@ -1,0 +1,160 @@
+"""End to end: tiny runs through `python main.py`, determinism, save/load/resume, files, video."""
+import os
+import pickle
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+import torch
+
+import main
+from conftest import run_main
+
+
+def params_of(network):
+    return torch.cat([p.detach().flatten() for p in network.parameters()])
+
+
+def tiny_trainer(tiny, *extra):
+    config = main.parse_flags([*tiny, *extra])
+    trainer = main.build_trainer(config, torch.device('cpu'))
+    trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'], 1e9, save_model=False, quiet=True)
+    main.close_envs(trainer.envs)
+    return trainer
+
+
+def test_same_seed_same_run(tiny):
+    a, b = tiny_trainer(tiny, 'SEED=3'), tiny_trainer(tiny, 'SEED=3')
+    assert a.env_steps == b.env_steps
+    assert torch.equal(params_of(a.policy_network), params_of(b.policy_network))
+    assert [r['returns'] for r in a.history] == [r['returns'] for r in b.history]
+    c = tiny_trainer(tiny, 'SEED=4')
+    assert not torch.equal(params_of(a.policy_network), params_of(c.policy_network))
+
+
+def test_collector_counts_steps_and_respects_the_time_limit(tiny):
+    trainer = tiny_trainer(tiny)
+    episodes = trainer.collect_episodes(6)
+    assert len(episodes) >= 6
+    for e in episodes:
+        assert 1 <= len(e.rewards) <= 300
+        assert e.observations.shape == (len(e.rewards), 2) and e.actions.shape == (len(e.rewards),)
+        assert e.terminated or len(e.rewards) == 300   # truncated only at the training limit
+        assert set(np.unique(e.actions)) <= {0, 1, 2}
+
+
+def test_train_save_load_and_resume(tiny, tmp_path):
+    model = tmp_path / 'model' / 'model.pth'
+    result = run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert 'Evaluation: greedy mean return' in result.stdout
+    assert 'steps/s' in result.stdout and 'success' in result.stdout
+    checkpoint = torch.load(model, weights_only=True)
+    for key in ('model', 'optimizer', 'episode', 'env_steps', 'config'):
+        assert key in checkpoint
+    assert checkpoint['episode'] >= 16 and checkpoint['env_steps'] > 0
+    assert checkpoint['config']['TRAIN_TIME_LIMIT'] == 300
+    assert [f for f in os.listdir(model.parent) if f.startswith('.')] == []   # no temp file left
+
+    policy = main.load_policy(str(model))
+    assert not policy.training
+    assert next(policy.parameters()).device.type == 'cpu'
+    saved = main.PolicyNetwork(**checkpoint['network'])
+    saved.load_state_dict(checkpoint['model'])
+    x = torch.tensor([[-0.5, 0.0], [0.3, 0.05]])
+    torch.testing.assert_close(policy(x), saved(x))
+
+    # TRAIN=False evaluates the saved model and leaves it untouched
+    before = model.read_bytes()
+    result = run_main([f'MODEL_PATH={model}', 'TRAIN=False', 'EVAL_EPISODES=3', 'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert 'Loaded model' in result.stdout and model.read_bytes() == before
+
+    # RESUME=True continues from the counters and weights of the checkpoint
+    result = run_main([*tiny, f'MODEL_PATH={model}', 'RESUME=True', 'TRAINING_EPISODES=32',
+                       'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    resumed = torch.load(model, weights_only=True)
+    assert f"Resuming from {model}: {checkpoint['episode']:,} episodes" in result.stdout
+    assert resumed['episode'] >= 32 and resumed['env_steps'] > checkpoint['env_steps']
+
+
+def test_resume_loads_weights_and_optimizer(tiny, tmp_path):
+    trainer = tiny_trainer(tiny)
+    path = str(tmp_path / 'm.pth')
+    trainer.save_checkpoint(path)
+    fresh = main.build_trainer(main.parse_flags([*tiny, 'SEED=9']), torch.device('cpu'))
+    fresh.load_checkpoint(path)
+    assert torch.equal(params_of(fresh.policy_network), params_of(trainer.policy_network))
+    assert torch.equal(params_of(fresh.value_network), params_of(trainer.value_network))
+    assert fresh.optimizer.state_dict()['state'][0]['step'] == trainer.optimizer.state_dict()['state'][0]['step']
+    assert (fresh.episode, fresh.env_steps, fresh.updates) == (trainer.episode, trainer.env_steps, trainer.updates)
+
+
+def test_missing_or_foreign_model_is_refused(tmp_path):
+    result = run_main(['TRAIN=False', f'MODEL_PATH={tmp_path}/none.pth'], tmp_path)
+    assert result.returncode == 2 and 'MODEL_PATH' in result.stderr and 'no such file' in result.stderr
+    junk = tmp_path / 'junk.pth'
+    junk.write_bytes(b'not a model')
+    result = run_main(['TRAIN=False', f'MODEL_PATH={junk}'], tmp_path)
+    assert result.returncode == 2 and 'not a checkpoint' in result.stderr
+    assert junk.read_bytes() == b'not a model'
+    result = run_main(['RESUME=True', f'MODEL_PATH={junk}'], tmp_path)
+    assert result.returncode == 2 and junk.read_bytes() == b'not a model'
+
+
+class Boom:
+    def __reduce__(self):
+        return (os.system, ('echo pwned > pwned.txt',))
+
+
+def test_params_file_round_trip_and_refusals(tmp_path):
+    path = tmp_path / 'params.pkl'
+    main.save_params_file(str(path), {'lr': 0.002, 'gamma': 0.995})
+    assert main.load_params(str(path)) == {'lr': 0.002, 'gamma': 0.995}
+
+    evil = tmp_path / 'evil.pkl'
+    evil.write_bytes(pickle.dumps({'lr': Boom(), 'gamma': 0.99}))
+    with pytest.raises(main.UsageError, match='PARAMS_PATH'):
+        main.load_params(str(evil))
+    assert not (tmp_path / 'pwned.txt').exists() and not os.path.exists('pwned.txt')
+
+    wrong = tmp_path / 'wrong.pkl'
+    wrong.write_bytes(pickle.dumps({'lr': -1.0, 'gamma': 0.99}))
+    with pytest.raises(main.UsageError, match="'lr' > 0"):
+        main.load_params(str(wrong))
+    result = run_main(['LOAD_PARAMS=True', f'PARAMS_PATH={wrong}'], tmp_path)
+    assert result.returncode == 2 and 'PARAMS_PATH' in result.stderr
+    assert not (tmp_path / 'model').exists()
+
+
+def test_finetune_end_to_end(tiny, tmp_path):
+    params = tmp_path / 'params.pkl'
+    model = tmp_path / 'model.pth'
+    result = run_main([*tiny, 'FINETUNE=True', 'FINETUNE_TRIALS=2', 'FINETUNE_STEPS=3000',
+                       f'PARAMS_PATH={params}', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.count('Trial ') == 2
+    best = main.load_params(str(params))
+    assert set(best) == {'lr', 'gamma'} and 1e-4 <= best['lr'] <= 1e-2
+    assert f"Training with lr={best['lr']:.3g}" in result.stdout and 'the study just run' in result.stdout
+    assert torch.load(model, weights_only=True)['config']['LEARNING_RATE'] == pytest.approx(best['lr'])
+
+    # LOAD_PARAMS=True trains with the saved parameters and says so
+    result = run_main([*tiny, 'LOAD_PARAMS=True', f'PARAMS_PATH={params}', f'MODEL_PATH={model}',
+                       'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert f"(from {params})" in result.stdout
+
+
+def test_video_has_one_frame_per_step_plus_the_first(tmp_path):
+    torch.manual_seed(0)
+    policy = main.PolicyNetwork(2, 3, 16)
+    path = tmp_path / 'video.mp4'
+    frames = main.record_video(policy, 'MountainCar-v0', str(path), seed=5)
+    # an untrained policy does not reach the goal: 200 steps, so 201 frames
+    assert frames == 201
+    reader = imageio.get_reader(str(path))
+    read = [frame for frame in reader]
+    assert len(read) == frames
+    assert read[0].shape == (400, 600, 3)   # not resized
