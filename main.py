@@ -83,7 +83,7 @@ OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': fl
 RENDER_MODES = (None, 'human')
 DEVICES = ('auto', 'cpu', 'cuda', 'mps')
 # Steps per forward/backward pass in an update: bounds the memory an update needs.
-UPDATE_CHUNK = 32_768
+UPDATE_CHUNK = 4096
 
 
 class UsageError(Exception):
@@ -275,8 +275,11 @@ class REINFORCE:
         action_probs = self.policy_network(states)
         return torch.multinomial(action_probs, 1).squeeze(1).cpu().numpy()
 
-    def collect_episodes(self, n_episodes):
+    def collect_episodes(self, n_episodes, max_env_steps=float('inf')):
         """Steps all envs in lockstep until n_episodes have finished, and returns them.
+
+        Returns fewer once the step budget max_env_steps is spent (Monte Carlo needs whole
+        episodes, so the unfinished ones are never used for an update).
 
         Each env starts a new episode as soon as its last one ends, so no env waits for the
         slowest (early episodes are long-tailed: a random walk takes 45k steps on average).
@@ -287,7 +290,7 @@ class REINFORCE:
         if self.observations is None:
             self.start_envs()
         finished = []
-        while len(finished) < n_episodes:
+        while len(finished) < n_episodes and self.env_steps < max_env_steps:
             actions = self.sample_actions(self.observations)
             for i, env in enumerate(self.envs):
                 next_observation, reward, terminated, truncated, _ = env.step(actions[i])
@@ -359,13 +362,15 @@ class REINFORCE:
         next_eval = self.env_steps + config['EVAL_INTERVAL']
         threshold = reward_threshold(config['ENV_ID'])
         recent = []                 # episodes finished since the last printed line
+        stats = {'entropy': float('nan')}
         last_line = (start, self.env_steps)
         try:
             while True:
-                episodes = self.collect_episodes(config['EPISODES_PER_UPDATE'])
+                episodes = self.collect_episodes(config['EPISODES_PER_UPDATE'], max_env_steps)
                 self.episode += len(episodes)
                 recent += episodes
-                stats = self.update_policy(episodes)
+                if episodes:
+                    stats = self.update_policy(episodes)
                 seconds = time.perf_counter() - start
                 out_of_budget = (self.episode >= max_episodes or self.env_steps >= max_env_steps
                                  or seconds >= max_seconds)
@@ -441,9 +446,9 @@ class REINFORCE:
 
 
 def progress_line(record, episodes, steps_per_second, entropy):
-    lengths = [len(e.rewards) for e in episodes]
-    returns = [float(e.rewards.sum()) for e in episodes]
-    success = np.mean([e.terminated for e in episodes]) if episodes else 0.0
+    lengths = [len(e.rewards) for e in episodes] or [float('nan')]
+    returns = [float(e.rewards.sum()) for e in episodes] or [float('nan')]
+    success = np.mean([e.terminated for e in episodes]) if episodes else float('nan')
     return (f"steps {record['env_steps']:>10,} | episodes {record['episode']:>6,} | "
             f"return {np.mean(returns):8.1f} | length {np.mean(lengths):7.0f} | "
             f"success {success:4.0%} | entropy {entropy:4.2f} | "

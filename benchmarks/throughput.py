@@ -1,0 +1,126 @@
+"""Throughput and memory, side by side in one run on this machine.
+
+    python benchmarks/throughput.py [--steps 1000000] [--common-steps 50000] [--long-steps 1500000]
+
+Each measurement runs in a fresh subprocess (so peak RSS is its own), one after another:
+  raw      gymnasium's MountainCar-v0 with random actions: the ceiling
+  ours     main.py's training (collection and updates), default flags, --steps env steps
+  ours@N   the same, on the first --common-steps steps only
+  article  the article's loop (benchmarks/article_reinforce.py) on the same --common-steps steps;
+           its O(T^2) return sum makes longer runs take hours
+  long     main.py's training with TRAIN_TIME_LIMIT=None (episodes of tens of thousands of steps),
+           --long-steps steps, for peak memory
+  short    main.py's training with TRAIN_TIME_LIMIT=1000, --long-steps steps, for comparison
+and prints steps per second, ratios to the raw rate, and peak RSS.
+"""
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, '..'))
+
+
+def peak_rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024   # Linux reports KiB
+
+
+def worker_raw(steps, seed=0):
+    import gymnasium as gym
+    import numpy as np
+    env = gym.make('MountainCar-v0')
+    env.reset(seed=seed)
+    actions = np.random.default_rng(seed).integers(0, 3, steps).tolist()
+    start = time.perf_counter()
+    for action in actions:
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            env.reset()
+    return {'steps': steps, 'seconds': time.perf_counter() - start}
+
+
+def worker_ours(steps, extra=()):
+    import torch
+    import main
+    torch.set_num_threads(1)   # as main.run() does
+    config = main.parse_flags(['STOP_RETURN=None', f'EVAL_INTERVAL={10 * steps}', 'SAVE_MODEL=False', *extra])
+    trainer = main.build_trainer(config, torch.device('cpu'))
+    start = time.perf_counter()
+    # one evaluation of EVAL_EPISODES runs when the budget is spent; the rate includes it
+    trainer.train(10 ** 9, steps, 10 ** 9, save_model=False, quiet=True)
+    seconds = time.perf_counter() - start
+    return {'steps': trainer.env_steps, 'seconds': seconds, 'episodes': trainer.episode,
+            'updates': trainer.updates, 'mean_episode_length': trainer.env_steps / max(trainer.episode, 1)}
+
+
+def worker_article(steps, seed=0):
+    import torch
+    import torch.optim as optim
+    import gymnasium as gym
+    import article_reinforce as article
+    torch.manual_seed(seed)
+    torch.set_num_threads(1)
+    env = gym.make('MountainCar-v0')
+    env.reset(seed=seed)
+    policy = article.PolicyNetwork(2, 3, device=article.device)
+    trainer = article.REINFORCE(env, policy, optim.Adam(policy.parameters(), lr=1e-3), gamma=0.99)
+    start = time.perf_counter()
+    done_steps, rewards = trainer.train(10 ** 6, steps)
+    return {'steps': done_steps, 'seconds': time.perf_counter() - start, 'episodes': len(rewards)}
+
+
+WORKERS = {'raw': worker_raw, 'ours': worker_ours, 'article': worker_article}
+
+
+def measure(kind, steps, extra=()):
+    command = [sys.executable, __file__, '--worker', kind, '--steps', str(steps), '--', *extra]
+    out = subprocess.run(command, capture_output=True, text=True, check=True, cwd=HERE)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main_benchmark():
+    parser = argparse.ArgumentParser()
+    parser.add_argument('--steps', type=int, default=1_000_000)
+    parser.add_argument('--common-steps', type=int, default=50_000)
+    parser.add_argument('--long-steps', type=int, default=1_500_000)
+    parser.add_argument('--worker', choices=sorted(WORKERS))
+    parser.add_argument('extra', nargs='*')
+    args = parser.parse_args()
+    if args.worker:
+        result = WORKERS[args.worker](args.steps, *([args.extra] if args.worker == 'ours' else []))
+        result['peak_rss_mb'] = peak_rss_mb()
+        print(json.dumps(result))
+        return
+
+    rows = [
+        ('raw env, random actions', measure('raw', 200_000)),
+        (f'main.py training, {args.steps:,} steps', measure('ours', args.steps)),
+        (f'main.py training, first {args.common_steps:,} steps', measure('ours', args.common_steps)),
+        (f'article loop, first {args.common_steps:,} steps', measure('article', args.common_steps)),
+        (f'main.py, TRAIN_TIME_LIMIT=None, {args.long_steps:,} steps',
+         measure('ours', args.long_steps, ['TRAIN_TIME_LIMIT=None'])),
+        (f'main.py, TRAIN_TIME_LIMIT=1000, {args.long_steps:,} steps',
+         measure('ours', args.long_steps, ['TRAIN_TIME_LIMIT=1000'])),
+    ]
+    raw_rate = rows[0][1]['steps'] / rows[0][1]['seconds']
+    print(f"{'what':<48} {'steps':>10} {'seconds':>8} {'steps/s':>9} {'x raw':>6} {'peak RSS':>9}  notes")
+    for name, r in rows:
+        rate = r['steps'] / r['seconds']
+        notes = ''
+        if 'mean_episode_length' in r:
+            notes = f"{r['updates']} updates, mean episode {r['mean_episode_length']:,.0f} steps"
+        elif 'episodes' in r:
+            notes = f"{r['episodes']} episode(s)"
+        print(f"{name:<48} {r['steps']:>10,} {r['seconds']:>8.1f} {rate:>9,.0f} {rate / raw_rate:>6.2f} "
+              f"{r['peak_rss_mb']:>6.0f} MB  {notes}")
+    ours_common = rows[2][1]['steps'] / rows[2][1]['seconds']
+    article_common = rows[3][1]['steps'] / rows[3][1]['seconds']
+    print(f"main.py / article on the same {args.common_steps:,} steps: {ours_common / article_common:.0f}x")
+
+
+if __name__ == '__main__':
+    main_benchmark()
