@@ -291,7 +291,7 @@ class REINFORCE:
             self.start_envs()
         finished = []
         while len(finished) < n_episodes and self.env_steps < max_env_steps:
-            actions = self.sample_actions(self.observations)
+            actions = self.sample_actions(self.observations).tolist()  # plain ints step faster
             for i, env in enumerate(self.envs):
                 next_observation, reward, terminated, truncated, _ = env.step(actions[i])
                 self.recorders[i].add(self.observations[i], actions[i], reward)

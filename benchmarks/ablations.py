@@ -1,0 +1,52 @@
+"""What each addition to the article's algorithm does: the default run with one change undone.
+
+    python benchmarks/ablations.py [SEEDS=0] [NAME=value ...]
+
+Every row is main.py's default configuration with the flags shown, on the same budget
+(MAX_ENV_STEPS=6M, MAX_TRAIN_SECONDS=300, unless overridden). It reports the env steps until
+a periodic evaluation first met -110, where the run stopped, and the greedy mean return of
+the final model over 1,000 held-out starts (see time_to_solve.py).
+"""
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from time_to_solve import solve_one  # noqa: E402
+
+BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
+VARIANTS = [
+    ('defaults', []),
+    ('no baseline', ['BASELINE=False']),
+    ('baseline on unscaled returns', ['RETURN_SCALE=1']),
+    ('no advantage normalisation', ['NORMALIZE_ADVANTAGES=False']),
+    ('no entropy bonus', ['ENTROPY_COEF=0']),
+    ('no observation scaling', ['SCALE_OBS=False']),
+    ("the article's gamma", ['GAMMA=0.99']),
+    ('training time limit 200 (the standard env)', ['TRAIN_TIME_LIMIT=200']),
+    ('no training time limit (the article)', ['TRAIN_TIME_LIMIT=None']),
+    ('one episode per update, one env (the article)', ['EPISODES_PER_UPDATE=1', 'NUM_ENVS=1']),
+]
+
+
+def main_benchmark(argv):
+    seeds = [0]
+    extra = []
+    for arg in argv:
+        if arg.startswith('SEEDS='):
+            seeds = [int(s) for s in arg[len('SEEDS='):].split(',')]
+        else:
+            extra.append(arg)
+    rows = []
+    for name, flags in VARIANTS:
+        for seed in seeds:
+            rows.append((name, flags, solve_one(seed, [*BUDGET, *flags, *extra])))
+    print("\n| change | flags | seed | steps to first eval >= -110 | steps at stop | seconds | held-out mean (1000 starts) | success |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, flags, r in rows:
+        first = f"{r['first_steps'] / 1e6:.2f}M" if r['first_steps'] else 'never'
+        print(f"| {name} | {' '.join(flags) or '-'} | {r['seed']} | {first} | {r['steps'] / 1e6:.2f}M | "
+              f"{r['seconds']:.0f} | {r['heldout_mean']:.1f} | {r['heldout_success']:.0%} |")
+
+
+if __name__ == '__main__':
+    main_benchmark(sys.argv[1:])
