@@ -72,7 +72,7 @@ NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0,
 ENTROPY_COEF = 0.01           # weight of the entropy bonus that keeps the policy exploring
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
 HIDDEN_DIM = 128              # units in each hidden layer (the article: 128)
-FINETUNE_STEPS = 1_500_000    # env steps of training in each Optuna trial
+FINETUNE_STEPS = 2_000_000    # env steps of training in each Optuna trial
 
 # Seeds of the evaluation episodes: far from the training seeds (SEED * 1000 + env index)
 VALIDATION_SEED = 1_000_000   # periodic evaluations during training and Optuna's objective
@@ -820,7 +820,7 @@ def run(config):
     torch.set_num_threads(1)
     print(f"Device: {device}")
     # Check the files this run will read before doing any work.
-    if not config['TRAIN'] or config['RESUME']:
+    if (not config['TRAIN'] and not config['FINETUNE']) or config['RESUME']:
         read_checkpoint(config['MODEL_PATH'])
     if config['LOAD_PARAMS'] and not config['FINETUNE']:
         load_params(config['PARAMS_PATH'])
@@ -828,6 +828,10 @@ def run(config):
     tuned = None
     if config['FINETUNE']:
         tuned = Optimizer(config, device, config['PARAMS_PATH']).optimize(config['FINETUNE_TRIALS'])
+        if not config['TRAIN']:
+            print(f"TRAIN=False: tuning only. Train with the tuned values: "
+                  f"python main.py LOAD_PARAMS=True PARAMS_PATH={config['PARAMS_PATH']}")
+            return {'config': plain_config(config), 'tuned': tuned}
     summary = {'config': plain_config(config)}
     if config['TRAIN']:
         config = choose_hyperparameters(config, tuned)
