@@ -25,6 +25,8 @@ VARIANTS = [
     ('training time limit 200 (the standard env)', ['TRAIN_TIME_LIMIT=200']),
     ('no training time limit (the article)', ['TRAIN_TIME_LIMIT=None']),
     ('one episode per update, one env (the article)', ['EPISODES_PER_UPDATE=1', 'NUM_ENVS=1']),
+    ('16 envs instead of 32', ['NUM_ENVS=16']),
+    ('8 envs instead of 32', ['NUM_ENVS=8']),
 ]
 
 
