@@ -257,6 +257,7 @@ class REINFORCE:
         self.env_steps = 0         # training env steps so far
         self.updates = 0           # policy updates so far
         self.history = []          # one dict per evaluation
+        self.validation_episodes = 0  # validation seeds used so far
         self.observations = None   # the current observation of every env
         self.recorders = None      # the episode in progress in every env
 
@@ -377,10 +378,7 @@ class REINFORCE:
                 if self.env_steps < next_eval and not out_of_budget:
                     continue
                 next_eval = self.env_steps + config['EVAL_INTERVAL']
-                result = evaluate_policy(self.policy_network, config['ENV_ID'],
-                                         config['EVAL_EPISODES'],
-                                         config['VALIDATION_SEED'] + len(self.history) * config['EVAL_EPISODES'],
-                                         self.device)
+                result = self.validate()
                 record = {'episode': self.episode, 'env_steps': self.env_steps,
                           'seconds': seconds, 'updates': self.updates, **result}
                 self.history.append(record)
@@ -394,10 +392,7 @@ class REINFORCE:
                 recent, last_line = [], (time.perf_counter(), self.env_steps)
                 if save_model:
                     self.save_checkpoint(config['MODEL_PATH'])
-                stop = config['STOP_RETURN']
-                if stop is not None and result['mean'] >= stop:
-                    if not quiet:
-                        print(f"Stopping: the evaluation ({result['mean']:.1f}) reached STOP_RETURN ({stop:g})")
+                if self.reached_stop_return(result, quiet):
                     break
                 if out_of_budget:
                     if not quiet:
@@ -410,6 +405,25 @@ class REINFORCE:
                 print(f"\nInterrupted: saved the checkpoint to {config['MODEL_PATH']}")
             raise
         return self.history
+
+    def validate(self):
+        """A greedy evaluation on the next EVAL_EPISODES validation seeds: fresh ones each time."""
+        first_seed = self.config['VALIDATION_SEED'] + self.validation_episodes
+        self.validation_episodes += self.config['EVAL_EPISODES']
+        return evaluate_policy(self.policy_network, self.config['ENV_ID'], self.config['EVAL_EPISODES'],
+                               first_seed, self.device)
+
+    def reached_stop_return(self, result, quiet):
+        stop = self.config['STOP_RETURN']
+        if stop is None or result['mean'] < stop:
+            return False
+        # The best of many noisy evaluations overstates the policy: confirm on fresh seeds.
+        confirmation = self.validate()
+        if not quiet:
+            verdict = 'Stopping' if confirmation['mean'] >= stop else 'Not confirmed, going on'
+            print(f"{verdict}: evaluation {result['mean']:.1f} reached STOP_RETURN ({stop:g}); "
+                  f"on fresh seeds {confirmation['mean']:.1f}")
+        return confirmation['mean'] >= stop
 
     # --- checkpoints ---------------------------------------------------------------------
 
@@ -571,6 +585,7 @@ class Optimizer:
 
     def optimize(self, n_trials=100, save_params=True):
         print(f"Optimizing hyperparameters: {n_trials} trials of {self.config['FINETUNE_STEPS']:,} steps")
+        optuna.logging.set_verbosity(optuna.logging.WARNING)   # objective() prints one line a trial
         sampler = optuna.samplers.TPESampler(seed=self.config['SEED'])
         study = optuna.create_study(direction='maximize', sampler=sampler)
         study.optimize(self.objective, n_trials=n_trials)

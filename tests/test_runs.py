@@ -158,3 +158,14 @@ def test_video_has_one_frame_per_step_plus_the_first(tmp_path):
     read = [frame for frame in reader]
     assert len(read) == frames
     assert read[0].shape == (400, 600, 3)   # not resized
+
+
+def test_stop_return_is_confirmed_on_fresh_seeds(tiny):
+    # any evaluation reaches -1000: the run stops at the first one, after a confirmation
+    trainer = tiny_trainer(tiny, 'STOP_RETURN=-1000', 'TRAINING_EPISODES=1000')
+    assert len(trainer.history) == 1 and trainer.episode < 1000
+    assert trainer.validation_episodes == 2 * 3
+    # nothing reaches 0: the run goes on to its budget, each evaluation on fresh seeds
+    trainer = tiny_trainer(tiny, 'STOP_RETURN=0', 'TRAINING_EPISODES=12', 'EVAL_INTERVAL=300')
+    seeds = [r['first_seed'] for r in trainer.history]
+    assert len(seeds) > 1 and len(set(seeds)) == len(seeds)
