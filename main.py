@@ -72,7 +72,7 @@ NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0,
 ENTROPY_COEF = 0.01           # weight of the entropy bonus that keeps the policy exploring
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
 HIDDEN_DIM = 128              # units in each hidden layer (the article: 128)
-FINETUNE_STEPS = 2_000_000    # env steps of training in each Optuna trial
+FINETUNE_STEPS = 4_000_000    # most env steps of training in each Optuna trial
 
 # Seeds of the evaluation episodes: far from the training seeds (SEED * 1000 + env index)
 VALIDATION_SEED = 1_000_000   # periodic evaluations during training and Optuna's objective
@@ -572,13 +572,13 @@ class Optimizer:
         # diverges, and gamma below 0.99 sees only ~100 steps ahead in a task that takes 100+.
         lr = trial.suggest_float('lr', 1e-4, 1e-2, log=True)
         gamma = trial.suggest_float('gamma', 0.99, 0.9999)
-        config = {**self.config, 'LEARNING_RATE': lr, 'GAMMA': gamma, 'STOP_RETURN': None}
+        # A trial stops early at STOP_RETURN like any run, so the good ones cost less time.
+        config = {**self.config, 'LEARNING_RATE': lr, 'GAMMA': gamma}
         trainer = build_trainer(config, self.device)
         trainer.train(max_episodes=config['TRAINING_EPISODES'], max_env_steps=config['FINETUNE_STEPS'],
                       max_seconds=config['MAX_TRAIN_SECONDS'], save_model=False, quiet=True)
         close_envs(trainer.envs)
-        result = evaluate_policy(trainer.policy_network, config['ENV_ID'], config['EVAL_EPISODES'],
-                                 config['VALIDATION_SEED'], self.device)
+        result = trainer.validate()   # on validation seeds the trial has not seen
         print(f"Trial {trial.number}: lr={lr:.2e} gamma={gamma:.5f} -> greedy mean return "
               f"{result['mean']:.1f} after {trainer.env_steps:,} steps", flush=True)
         return result['mean']
