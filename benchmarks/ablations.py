@@ -11,7 +11,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from time_to_solve import solve_one  # noqa: E402
+from time_to_solve import seeds_and_flags, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
 VARIANTS = [
@@ -31,13 +31,7 @@ VARIANTS = [
 
 
 def main_benchmark(argv):
-    seeds = [0]
-    extra = []
-    for arg in argv:
-        if arg.startswith('SEEDS='):
-            seeds = [int(s) for s in arg[len('SEEDS='):].split(',')]
-        else:
-            extra.append(arg)
+    seeds, extra = seeds_and_flags(argv, [0])
     rows = []
     for name, flags in VARIANTS:
         for seed in seeds:

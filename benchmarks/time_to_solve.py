@@ -42,14 +42,19 @@ def describe(values, fmt):
     return f"median {fmt(statistics.median(values))}, range {fmt(min(values))} .. {fmt(max(values))}"
 
 
-def main_benchmark(argv):
-    seeds = [0, 1, 2, 3, 4]
+def seeds_and_flags(argv, seeds):
+    """Splits SEEDS=0,1,... (replacing the default seeds) from the NAME=value flags for main.py."""
     extra = []
     for arg in argv:
         if arg.startswith('SEEDS='):
             seeds = [int(s) for s in arg[len('SEEDS='):].split(',')]
         else:
             extra.append(arg)
+    return seeds, extra
+
+
+def main_benchmark(argv):
+    seeds, extra = seeds_and_flags(argv, [0, 1, 2, 3, 4])
     rows = [solve_one(seed, extra) for seed in seeds]
     print("\nseed | steps to first eval >= -110 | seconds | steps at stop | seconds | held-out mean (1000) | success")
     for r in rows:
