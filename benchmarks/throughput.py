@@ -1,6 +1,6 @@
 """Throughput and memory, side by side in one run on this machine.
 
-    python benchmarks/throughput.py [--steps 1000000] [--common-steps 50000] [--long-steps 1500000]
+    python benchmarks/throughput.py [--steps 1000000] [--common-steps 20000] [--long-steps 1500000]
 
 Each measurement runs in a fresh subprocess (so peak RSS is its own), one after another:
   raw      gymnasium's MountainCar-v0 with random actions: the ceiling
@@ -85,7 +85,7 @@ def measure(kind, steps, extra=()):
 def main_benchmark():
     parser = argparse.ArgumentParser()
     parser.add_argument('--steps', type=int, default=1_000_000)
-    parser.add_argument('--common-steps', type=int, default=50_000)
+    parser.add_argument('--common-steps', type=int, default=20_000)
     parser.add_argument('--long-steps', type=int, default=1_500_000)
     parser.add_argument('--worker', choices=sorted(WORKERS))
     parser.add_argument('extra', nargs='*')
@@ -112,7 +112,8 @@ def main_benchmark():
         rate = r['steps'] / r['seconds']
         notes = ''
         if 'mean_episode_length' in r:
-            notes = f"{r['updates']} updates, mean episode {r['mean_episode_length']:,.0f} steps"
+            notes = (f"{r['updates']} updates, {r['episodes']} episodes finished"
+                     + (f", mean length {r['mean_episode_length']:,.0f} steps" if r['episodes'] else ''))
         elif 'episodes' in r:
             notes = f"{r['episodes']} episode(s)"
         print(f"{name:<48} {r['steps']:>10,} {r['seconds']:>8.1f} {rate:>9,.0f} {rate / raw_rate:>6.2f} "

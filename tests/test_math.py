@@ -100,12 +100,20 @@ def test_advantages_subtract_the_baseline_and_normalize(tiny):
     observations = torch.randn(64, 2) * torch.tensor([0.5, 0.03]) + torch.tensor([-0.5, 0.0])
     returns = -torch.arange(64, dtype=torch.float32)
     with torch.no_grad():
-        baseline = trainer.value_network(observations) * config['RETURN_SCALE']
+        values = trainer.value_network(observations)
+    baseline = trainer.fit_baseline(observations, returns)
+    torch.testing.assert_close(baseline, values * config['RETURN_SCALE'])
+    # the value gradient is that of mean (V - G / scale)^2
+    want = torch.autograd.grad(((trainer.value_network(observations) - returns / config['RETURN_SCALE']) ** 2).mean(),
+                               trainer.value_network.fc3.bias)[0]
+    torch.testing.assert_close(trainer.value_network.fc3.bias.grad, want)
     raw = returns - baseline
-    got = trainer.compute_advantages(observations, returns)
+    got = trainer.compute_advantages(returns, baseline)
     np.testing.assert_allclose(got, (raw - raw.mean()) / (raw.std() + 1e-8), rtol=1e-4, atol=1e-5)
     trainer.config = {**config, 'BASELINE': False, 'NORMALIZE_ADVANTAGES': False}
-    assert torch.equal(trainer.compute_advantages(observations, returns), returns)
+    no_baseline = trainer.fit_baseline(observations, returns)
+    assert torch.equal(no_baseline, torch.zeros(64))
+    assert torch.equal(trainer.compute_advantages(returns, no_baseline), returns)
 
 
 def test_policy_takes_raw_observations_and_returns_probabilities():
