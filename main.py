@@ -7,7 +7,7 @@ Run:   python main.py                      (train, evaluate, save model/model.pt
        python main.py FINETUNE=True        (tune lr and gamma with Optuna, then train with them)
 
 With the default flags a laptop CPU teaches the car to cross the mountain by the Gym criterion
-(a greedy mean return >= -110 on the standard 200-step env) in about a minute. The file follows
+(a greedy mean return >= -110 on the standard 200-step env) in a few minutes. The file follows
 the article's sections in order; every place where it departs from the article's code says why,
 and README.md lists them all.
 """
@@ -575,7 +575,7 @@ class Optimizer:
         self.params_path = params_path
 
     def objective(self, trial):
-        # suggest_float(..., log=True) replaces the deprecated suggest_loguniform/suggest_uniform.
+        # suggest_float(..., log=True): the article's log-uniform and uniform calls are deprecated.
         # The ranges are narrower than the article's (1e-5..1e-1, 0.9..0.999): lr above 1e-2
         # diverges, and gamma below 0.99 sees only ~100 steps ahead in a task that takes 100+.
         lr = trial.suggest_float('lr', 1e-4, 1e-2, log=True)
