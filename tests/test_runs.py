@@ -169,3 +169,23 @@ def test_stop_return_is_confirmed_on_fresh_seeds(tiny):
     trainer = tiny_trainer(tiny, 'STOP_RETURN=0', 'TRAINING_EPISODES=12', 'EVAL_INTERVAL=300')
     seeds = [r['first_seed'] for r in trainer.history]
     assert len(seeds) > 1 and len(set(seeds)) == len(seeds)
+
+
+def test_ctrl_c_saves_the_checkpoint_and_exits_130(tiny, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    from conftest import ROOT
+    model = tmp_path / 'model.pth'
+    args = [*tiny, 'TRAINING_EPISODES=1000000', f'MODEL_PATH={model}', 'SAVE_VIDEO=False']
+    process = subprocess.Popen([sys.executable, os.path.join(ROOT, 'main.py'), *args], cwd=tmp_path,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               env={**os.environ, 'PYTHONUNBUFFERED': '1'})
+    for line in process.stdout:      # wait until training is under way
+        if line.startswith('steps '):
+            break
+    process.send_signal(signal.SIGINT)
+    out, _ = process.communicate(timeout=120)
+    assert process.returncode == 130
+    assert 'Interrupted: saved the checkpoint' in out
+    assert torch.load(model, weights_only=True)['episode'] > 0
