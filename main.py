@@ -522,6 +522,8 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
 
     The article's VideoRecorder is gone from Gymnasium 1.x; we render rgb_array frames.
     """
+    # rgb_array frames need no window: SDL's dummy video driver stops pygame looking for a display
+    os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')
     env = gym.make(env_id, render_mode='rgb_array')
     observation, _ = env.reset(seed=seed)
     frames = [env.render()]
