@@ -790,7 +790,9 @@ def read_checkpoint(path):
         raise UsageError(f"MODEL_PATH={path}: no such file; train one first (TRAIN=True)")
     try:
         checkpoint = torch.load(path, map_location='cpu', weights_only=True)
-        checkpoint['model'], checkpoint['network']['hidden_dim']
+        if not (isinstance(checkpoint, dict) and 'model' in checkpoint
+                and 'hidden_dim' in checkpoint.get('network', {})):
+            raise ValueError('missing the model or network entries')
     except Exception as e:  # any unreadable or foreign file is the user's input, not our bug
         raise UsageError(f"MODEL_PATH={path}: not a checkpoint written by main.py "
                          f"({type(e).__name__})") from None
@@ -843,8 +845,9 @@ def save_params_file(path, params):
 def run(config):
     """Does what the flags ask, and returns a summary dict (the benchmarks read it)."""
     device = choose_device(config['DEVICE'])
-    # A 2x128 MLP on batches of 32 gains nothing from more CPU threads; one thread also keeps a
-    # run reproducible and leaves the other cores to other runs.
+    # One thread: the thread count changes float sums and so the whole run, and a fixed count
+    # keeps a run independent of the machine's cores. Two threads made updates ~11% faster on a
+    # 2-core machine; the per-step forward pass on a batch of 32 gains nothing from them.
     torch.set_num_threads(1)
     print(f"Device: {device}")
     # Check the files this run will read before doing any work.

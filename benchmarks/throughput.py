@@ -29,7 +29,7 @@ def peak_rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024   # Linux reports KiB
 
 
-def worker_raw(steps, seed=0):
+def worker_raw(steps, extra=(), seed=0):
     import gymnasium as gym
     import numpy as np
     env = gym.make('MountainCar-v0')
@@ -57,7 +57,7 @@ def worker_ours(steps, extra=()):
             'updates': trainer.updates, 'mean_episode_length': trainer.env_steps / max(trainer.episode, 1)}
 
 
-def worker_article(steps, seed=0):
+def worker_article(steps, extra=(), seed=0):
     import torch
     import torch.optim as optim
     import gymnasium as gym
@@ -91,7 +91,7 @@ def main_benchmark():
     parser.add_argument('extra', nargs='*')
     args = parser.parse_args()
     if args.worker:
-        result = WORKERS[args.worker](args.steps, *([args.extra] if args.worker == 'ours' else []))
+        result = WORKERS[args.worker](args.steps, args.extra)   # extra flags: for 'ours' only
         result['peak_rss_mb'] = peak_rss_mb()
         print(json.dumps(result))
         return
