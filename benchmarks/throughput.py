@@ -1,10 +1,12 @@
 """Throughput and memory, side by side in one run on this machine.
 
     python benchmarks/throughput.py [--steps 1000000] [--common-steps 20000] [--long-steps 1500000]
+                                    [--repeats 3]
 
 Each measurement runs in a fresh subprocess (so peak RSS is its own), one after another:
   raw      gymnasium's MountainCar-v0 with random actions: the ceiling
   ours     main.py's training (collection and updates), default flags, --steps env steps
+           (raw and ours alternate --repeats times; the median run of each is shown)
   ours@N   the same, on the first --common-steps steps only
   article  the article's loop (benchmarks/article_reinforce.py) on the same --common-steps steps;
            its O(T^2) return sum makes longer runs take hours
@@ -46,7 +48,6 @@ def worker_raw(steps, extra=(), seed=0):
 def worker_ours(steps, extra=()):
     import torch
     import main
-    torch.set_num_threads(1)   # as main.run() does
     config = main.parse_flags(['STOP_RETURN=None', f'EVAL_INTERVAL={10 * steps}', 'SAVE_MODEL=False', *extra])
     trainer = main.build_trainer(config, torch.device('cpu'))
     start = time.perf_counter()
@@ -62,8 +63,9 @@ def worker_article(steps, extra=(), seed=0):
     import torch.optim as optim
     import gymnasium as gym
     import article_reinforce as article
+    import main
     torch.manual_seed(seed)
-    torch.set_num_threads(1)
+    torch.set_num_threads(main.default_config()['THREADS'])   # as main.py trains
     env = gym.make('MountainCar-v0')
     env.reset(seed=seed)
     policy = article.PolicyNetwork(2, 3, device=article.device)
@@ -82,11 +84,20 @@ def measure(kind, steps, extra=()):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def rate(result):
+    return result['steps'] / result['seconds']
+
+
+def median_run(results):
+    return sorted(results, key=rate)[len(results) // 2]
+
+
 def main_benchmark():
     parser = argparse.ArgumentParser()
     parser.add_argument('--steps', type=int, default=1_000_000)
     parser.add_argument('--common-steps', type=int, default=20_000)
     parser.add_argument('--long-steps', type=int, default=1_500_000)
+    parser.add_argument('--repeats', type=int, default=3)
     parser.add_argument('--worker', choices=sorted(WORKERS))
     parser.add_argument('extra', nargs='*')
     args = parser.parse_args()
@@ -96,9 +107,13 @@ def main_benchmark():
         print(json.dumps(result))
         return
 
+    # The machine's speed drifts by +-15% over minutes: measure the ceiling and main.py's rate in
+    # alternation, --repeats times, and report the run with the median rate of each.
+    pairs = [(measure('raw', 200_000), measure('ours', args.steps)) for _ in range(args.repeats)]
+    ratios = sorted(rate(ours) / rate(raw) for raw, ours in pairs)
     rows = [
-        ('raw env, random actions', measure('raw', 200_000)),
-        (f'main.py training, {args.steps:,} steps', measure('ours', args.steps)),
+        ('raw env, random actions', median_run([raw for raw, _ in pairs])),
+        (f'main.py training, {args.steps:,} steps', median_run([ours for _, ours in pairs])),
         (f'main.py training, first {args.common_steps:,} steps', measure('ours', args.common_steps)),
         (f'article loop, first {args.common_steps:,} steps', measure('article', args.common_steps)),
         (f'main.py, TRAIN_TIME_LIMIT=None, {args.long_steps:,} steps',
@@ -106,20 +121,20 @@ def main_benchmark():
         (f'main.py, TRAIN_TIME_LIMIT=1000, {args.long_steps:,} steps',
          measure('ours', args.long_steps, ['TRAIN_TIME_LIMIT=1000'])),
     ]
-    raw_rate = rows[0][1]['steps'] / rows[0][1]['seconds']
+    raw_rate = rate(rows[0][1])
     print(f"{'what':<48} {'steps':>10} {'seconds':>8} {'steps/s':>9} {'x raw':>6} {'peak RSS':>9}  notes")
     for name, r in rows:
-        rate = r['steps'] / r['seconds']
         notes = ''
         if 'mean_episode_length' in r:
             notes = (f"{r['updates']} updates, {r['episodes']} episodes finished"
                      + (f", mean length {r['mean_episode_length']:,.0f} steps" if r['episodes'] else ''))
         elif 'episodes' in r:
             notes = f"{r['episodes']} episode(s)"
-        print(f"{name:<48} {r['steps']:>10,} {r['seconds']:>8.1f} {rate:>9,.0f} {rate / raw_rate:>6.2f} "
+        print(f"{name:<48} {r['steps']:>10,} {r['seconds']:>8.1f} {rate(r):>9,.0f} {rate(r) / raw_rate:>6.2f} "
               f"{r['peak_rss_mb']:>6.0f} MB  {notes}")
-    ours_common = rows[2][1]['steps'] / rows[2][1]['seconds']
-    article_common = rows[3][1]['steps'] / rows[3][1]['seconds']
+    print(f"main.py / raw env, each of {args.repeats} side-by-side pairs: "
+          + ', '.join(f'{r:.2f}x' for r in ratios) + f" (median {ratios[len(ratios) // 2]:.2f}x)")
+    ours_common, article_common = rate(rows[2][1]), rate(rows[3][1])
     print(f"main.py / article on the same {args.common_steps:,} steps: {ours_common / article_common:.0f}x")
 
 

@@ -138,3 +138,38 @@ def test_update_is_the_same_in_chunks(tiny, monkeypatch):
         trainer.update_policy(episodes)
         return torch.cat([p.detach().flatten() for p in trainer.policy_network.parameters()])
     torch.testing.assert_close(one_update(256), one_update(1 << 20), rtol=1e-5, atol=1e-6)
+
+
+class FixedPolicy(torch.nn.Module):
+    """pi(a|s) = probs[s_0], whatever the rest of the observation: a known distribution."""
+
+    def __init__(self, probs):
+        super().__init__()
+        self.probs = torch.tensor(probs, dtype=torch.float32)
+
+    def forward(self, x):
+        return self.probs[x[:, 0].long()]
+
+
+@pytest.mark.parametrize('probs', [[[0.2, 0.5, 0.3]], [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
+def test_sampled_actions_follow_the_policy(probs):
+    n = 60_000
+    trainer = main.build_trainer(main.parse_flags(['NUM_ENVS=1']), torch.device('cpu'))
+    trainer.policy_network = FixedPolicy(probs)
+    states = np.zeros((n, 2), dtype=np.float32)
+    states[:, 0] = np.arange(n) % len(probs)
+    actions = trainer.sample_actions(states)
+    assert set(np.unique(actions)) <= {0, 1, 2}
+    for s, p in enumerate(probs):
+        counts = np.bincount(actions[states[:, 0] == s], minlength=3)
+        freq, p = counts / counts.sum(), np.array(p)
+        # within 5 standard errors of each probability, and exactly 0 or 1 where p is
+        assert np.all(np.abs(freq - p) <= 5 * np.sqrt(p * (1 - p) / counts.sum())), (freq, p)
+
+
+def test_sampled_actions_stay_in_range_when_probabilities_sum_short_of_one():
+    # softmax in float32 can sum to 0.99999994; a draw u above the sum must still give an action
+    trainer = main.build_trainer(main.parse_flags(['NUM_ENVS=1']), torch.device('cpu'))
+    trainer.policy_network = FixedPolicy([[0.0, 0.0, 0.99]])
+    actions = trainer.sample_actions(np.zeros((10_000, 2), dtype=np.float32))
+    assert set(actions.tolist()) == {2}

@@ -1,6 +1,7 @@
 """End to end: tiny runs through `python main.py`, determinism, save/load/resume, files, video."""
 import os
 import pickle
+import signal
 
 import imageio.v2 as imageio
 import numpy as np
@@ -172,7 +173,6 @@ def test_stop_return_is_confirmed_on_fresh_seeds(tiny):
 
 
 def test_ctrl_c_saves_the_checkpoint_and_exits_130(tiny, tmp_path):
-    import signal
     import subprocess
     import sys
     from conftest import ROOT
@@ -180,7 +180,9 @@ def test_ctrl_c_saves_the_checkpoint_and_exits_130(tiny, tmp_path):
     args = [*tiny, 'TRAINING_EPISODES=1000000', f'MODEL_PATH={model}', 'SAVE_VIDEO=False']
     process = subprocess.Popen([sys.executable, os.path.join(ROOT, 'main.py'), *args], cwd=tmp_path,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               env={**os.environ, 'PYTHONUNBUFFERED': '1'})
+                               env={**os.environ, 'PYTHONUNBUFFERED': '1'},
+                               # a shell that starts the tests in the background ignores SIGINT
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     for line in process.stdout:      # wait until training is under way
         if line.startswith('steps '):
             break
@@ -189,3 +191,30 @@ def test_ctrl_c_saves_the_checkpoint_and_exits_130(tiny, tmp_path):
     assert process.returncode == 130
     assert 'Interrupted: saved the checkpoint' in out
     assert torch.load(model, weights_only=True)['episode'] > 0
+
+
+def test_ctrl_c_during_a_write_waits_until_the_file_is_whole(tmp_path):
+    path = tmp_path / 'model.pth'
+    path.write_bytes(b'old')
+
+    def write(f):
+        f.write(b'new, ')
+        signal.raise_signal(signal.SIGINT)      # Ctrl-C halfway through the write
+        f.write(b'whole')
+    with pytest.raises(KeyboardInterrupt):
+        main.atomic_write(str(path), write)
+    assert path.read_bytes() == b'new, whole'
+    assert os.listdir(tmp_path) == ['model.pth']   # no temporary file left behind
+
+
+def test_a_failed_write_keeps_the_old_file(tmp_path):
+    path = tmp_path / 'model.pth'
+    path.write_bytes(b'old')
+
+    def write(f):
+        f.write(b'half')
+        raise OSError('disk full')
+    with pytest.raises(OSError):
+        main.atomic_write(str(path), write)
+    assert path.read_bytes() == b'old'
+    assert os.listdir(tmp_path) == ['model.pth']
