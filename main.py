@@ -503,22 +503,24 @@ def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'
     """
     envs = [gym.make(env_id) for _ in range(n_episodes)]
     observations = np.stack([env.reset(seed=first_seed + i)[0] for i, env in enumerate(envs)])
-    returns = np.zeros(n_episodes)
-    reached_goal = np.zeros(n_episodes, dtype=bool)
-    running = np.ones(n_episodes, dtype=bool)
-    while running.any():
-        indices = np.flatnonzero(running)
-        for i, action in zip(indices, greedy_actions(policy_network, observations[indices], device)):
+    returns = [0.0] * n_episodes
+    reached_goal = [False] * n_episodes
+    running = list(range(n_episodes))     # the envs whose episode has not ended
+    while running:
+        actions = greedy_actions(policy_network, observations[running], device).tolist()
+        still_running = []
+        for i, action in zip(running, actions):
             observations[i], reward, terminated, truncated, _ = envs[i].step(action)
             returns[i] += reward
             if terminated or truncated:
-                running[i] = False
                 reached_goal[i] = terminated
+            else:
+                still_running.append(i)
+        running = still_running
     for env in envs:
         env.close()
-    return {'mean': float(returns.mean()), 'std': float(returns.std()),
-            'success': float(reached_goal.mean()), 'returns': returns.tolist(),
-            'first_seed': first_seed}
+    return {'mean': float(np.mean(returns)), 'std': float(np.std(returns)),
+            'success': float(np.mean(reached_goal)), 'returns': returns, 'first_seed': first_seed}
 
 
 def reward_threshold(env_id):

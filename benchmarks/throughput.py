@@ -1,12 +1,12 @@
 """Throughput and memory, side by side in one run on this machine.
 
     python benchmarks/throughput.py [--steps 1000000] [--common-steps 20000] [--long-steps 1500000]
-                                    [--repeats 3]
+                                    [--repeats 5]
 
 Each measurement runs in a fresh subprocess (so peak RSS is its own), one after another:
   raw      gymnasium's MountainCar-v0 with random actions: the ceiling
   ours     main.py's training (collection and updates), default flags, --steps env steps
-           (raw and ours alternate --repeats times; the median run of each is shown)
+           (--repeats runs, each between two raw ones: see the ratio line)
   ours@N   the same, on the first --common-steps steps only
   article  the article's loop (benchmarks/article_reinforce.py) on the same --common-steps steps;
            its O(T^2) return sum makes longer runs take hours
@@ -97,7 +97,7 @@ def main_benchmark():
     parser.add_argument('--steps', type=int, default=1_000_000)
     parser.add_argument('--common-steps', type=int, default=20_000)
     parser.add_argument('--long-steps', type=int, default=1_500_000)
-    parser.add_argument('--repeats', type=int, default=3)
+    parser.add_argument('--repeats', type=int, default=5)
     parser.add_argument('--worker', choices=sorted(WORKERS))
     parser.add_argument('extra', nargs='*')
     args = parser.parse_args()
@@ -107,13 +107,19 @@ def main_benchmark():
         print(json.dumps(result))
         return
 
-    # The machine's speed drifts by +-15% over minutes: measure the ceiling and main.py's rate in
-    # alternation, --repeats times, and report the run with the median rate of each.
-    pairs = [(measure('raw', 200_000), measure('ours', args.steps)) for _ in range(args.repeats)]
-    ratios = sorted(rate(ours) / rate(raw) for raw, ours in pairs)
+    # This shared machine's speed drifts by 10-20% over minutes. So main.py's run is measured
+    # --repeats times, each between two measurements of the raw rate; a ratio divides main.py's
+    # rate by the mean of the two raw rates around it. Shown: the median ratio, and the median
+    # run of each kind.
+    raws, ours_runs, ratios = [measure('raw', 200_000)], [], []
+    for _ in range(args.repeats):
+        ours_runs.append(measure('ours', args.steps))
+        raws.append(measure('raw', 200_000))
+        ratios.append(rate(ours_runs[-1]) / ((rate(raws[-2]) + rate(raws[-1])) / 2))
+    ratios.sort()
     rows = [
-        ('raw env, random actions', median_run([raw for raw, _ in pairs])),
-        (f'main.py training, {args.steps:,} steps', median_run([ours for _, ours in pairs])),
+        ('raw env, random actions', median_run(raws)),
+        (f'main.py training, {args.steps:,} steps', median_run(ours_runs)),
         (f'main.py training, first {args.common_steps:,} steps', measure('ours', args.common_steps)),
         (f'article loop, first {args.common_steps:,} steps', measure('article', args.common_steps)),
         (f'main.py, TRAIN_TIME_LIMIT=None, {args.long_steps:,} steps',
@@ -132,7 +138,7 @@ def main_benchmark():
             notes = f"{r['episodes']} episode(s)"
         print(f"{name:<48} {r['steps']:>10,} {r['seconds']:>8.1f} {rate(r):>9,.0f} {rate(r) / raw_rate:>6.2f} "
               f"{r['peak_rss_mb']:>6.0f} MB  {notes}")
-    print(f"main.py / raw env, each of {args.repeats} side-by-side pairs: "
+    print(f"main.py / raw env, {args.repeats} runs each between two raw ones: "
           + ', '.join(f'{r:.2f}x' for r in ratios) + f" (median {ratios[len(ratios) // 2]:.2f}x)")
     ours_common, article_common = rate(rows[2][1]), rate(rows[3][1])
     print(f"main.py / article on the same {args.common_steps:,} steps: {ours_common / article_common:.0f}x")

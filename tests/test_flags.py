@@ -1,10 +1,11 @@
 """The flag parser: NAME=value typed by the default, --help, and refusals with exit status 2."""
 import os
+import re
 
 import pytest
 
 import main
-from conftest import run_main
+from conftest import ROOT, run_main
 
 
 def test_defaults_are_the_flags_at_the_top_of_the_file():
@@ -74,3 +75,13 @@ def test_unavailable_device_is_refused():
     with pytest.raises(main.UsageError, match='DEVICE=cuda'):
         main.choose_device('cuda')
     assert main.choose_device('auto').type in ('cpu', 'mps')
+
+
+def test_readme_flag_table_matches_the_flags():
+    with open(os.path.join(ROOT, 'README.md')) as f:
+        rows = re.findall(r'^\| `([A-Z_]+)` \| `(.*?)` \| (.*) \|$', f.read(), re.MULTILINE)
+    comments = main.flag_comments()
+    assert [name for name, _, _ in rows] == list(comments)
+    for name, default, comment in rows:
+        assert default == repr(main.default_config()[name]), name
+        assert comment == comments[name], name
