@@ -1,6 +1,6 @@
 """What each addition to the article's algorithm does: the default run with one change undone.
 
-    python benchmarks/ablations.py [SEEDS=0] [NAME=value ...]
+    python benchmarks/ablations.py [SEEDS=0] [ROWS=0,1,...] [NAME=value ...]
 
 Every row is main.py's default configuration with the flags shown, on the same budget
 (MAX_ENV_STEPS=6M, MAX_TRAIN_SECONDS=300, unless overridden). It reports the env steps until
@@ -30,10 +30,18 @@ VARIANTS = [
 ]
 
 
+def rows_and_flags(argv):
+    """Splits ROWS=0,3,... (some of the variants, by their place in VARIANTS) from the rest."""
+    rows = [a for a in argv if a.startswith('ROWS=')]
+    chosen = [int(i) for i in rows[-1][len('ROWS='):].split(',')] if rows else range(len(VARIANTS))
+    return [VARIANTS[i] for i in chosen], [a for a in argv if not a.startswith('ROWS=')]
+
+
 def main_benchmark(argv):
+    variants, argv = rows_and_flags(argv)
     seeds, extra = seeds_and_flags(argv, [0])
     rows = []
-    for name, flags in VARIANTS:
+    for name, flags in variants:
         for seed in seeds:
             rows.append((name, flags, solve_one(seed, [*BUDGET, *flags, *extra])))
     print("\n| change | flags | seed | steps to first eval >= -110 | steps at stop | seconds | held-out mean (1000 starts) | success |")
