@@ -285,8 +285,11 @@ class REINFORCE:
         """a_t ~ pi(.|s_t) for every env at once: one forward pass for all of them."""
         states = torch.from_numpy(observations).to(self.device)
         action_probs = self.policy_network(states).cpu().numpy()
-        # Inverse-CDF sampling: with u ~ U(0, 1), a_t = #{a < last : P(A <= a) < u}.
-        # numpy does this in a quarter of the time torch.multinomial takes on a batch of 32.
+        # Inverse-CDF sampling with u ~ U(0, 1): a_t is the first action a with P(A <= a) >= u,
+        # that is the number of actions before it whose cumulative probability is below u. The
+        # last action's cumulative probability (1, up to rounding) is left out, so rounding can
+        # never give an action past the last. numpy does this in a quarter of the time
+        # torch.multinomial takes on a batch of 32.
         u = self.rng.random((len(action_probs), 1))
         return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
 
