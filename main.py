@@ -50,7 +50,7 @@ LEARNING_RATE = 1e-3          # Adam learning rate of the policy network
 # What a real run needs
 SEED = 0                      # seeds python, numpy, torch and the training envs
 DEVICE = 'auto'               # 'auto' (cuda, then mps, then cpu), 'cpu', 'cuda' or 'mps'
-THREADS = 2                   # CPU threads of PyTorch (a run's numbers depend on it, as on SEED)
+THREADS = 1                   # CPU threads of PyTorch (a run's numbers depend on it, as on SEED)
 ENV_ID = 'MountainCar-v0'     # the Gymnasium environment
 MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=False and RESUME
 PARAMS_PATH = 'params.pkl'    # tuned hyperparameters: written by FINETUNE, read by LOAD_PARAMS
@@ -775,8 +775,9 @@ def build_networks(config, env, device):
 def build_trainer(config, device):
     seed_everything(config['SEED'])
     # A fixed thread count, not the machine's: the count changes how float sums are split, and
-    # so the whole run. Two threads make an update ~1.4x faster; the per-step forward pass on a
-    # batch of 32 is too small to gain from them.
+    # so the whole run. One by default: a second thread makes an update faster (~1.3x on two
+    # cores) but spins on its core between updates, and two runs side by side on two cores,
+    # each with two threads, ran ten times slower.
     torch.set_num_threads(config['THREADS'])
     envs = make_training_envs(config)
     policy, value = build_networks(config, envs[0], device)

@@ -1,0 +1,96 @@
+"""Where a training step's time goes: microseconds per env step, by part.
+
+    python benchmarks/where_time_goes.py [--rounds 15] [--steps 16000] [NAME=value ...]
+
+The collector is timed three ways, in alternating rounds in one process (so that the machine's
+drift hits all three alike), and the differences give each part's cost:
+  full                 REINFORCE.collect_episodes as main.py runs it (32 envs, default flags)
+  no forward pass      the same with uniformly random actions instead of the policy's
+  no forward, no record  and with nothing recorded
+The update is timed on a batch of 32 episodes of 5,000 steps, with 1 and 2 torch threads.
+Times are wall-clock (CPU time would count a second thread's spinning), medians over the rounds.
+"""
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
+import main  # noqa: E402
+
+
+class RandomActions(main.REINFORCE):
+    def sample_actions(self, observations):
+        return self.rng.integers(0, 3, len(observations))
+
+
+class NothingRecorded(main.EpisodeRecorder):
+    def add(self, observation, action, reward):
+        pass
+
+
+class RandomActionsNothingRecorded(RandomActions):
+    def start_envs(self):
+        super().start_envs()
+        self.recorders = [NothingRecorded() for _ in self.envs]
+
+
+def collector_costs(rounds, steps, flags):
+    config = main.parse_flags(['SAVE_MODEL=False', *flags])
+    trainers = {}
+    for name, cls in [('full', main.REINFORCE), ('no forward pass', RandomActions),
+                      ('no forward, no record', RandomActionsNothingRecorded)]:
+        trainer = main.build_trainer(config, torch.device('cpu'))
+        trainer.__class__ = cls
+        trainers[name] = trainer
+    times = {name: [] for name in trainers}
+    for _ in range(rounds):
+        for name, trainer in trainers.items():
+            start = time.perf_counter()
+            trainer.collect_episodes(10 ** 9, trainer.env_steps + steps)
+            times[name].append((time.perf_counter() - start) / steps * 1e6)
+            if isinstance(trainer, RandomActionsNothingRecorded):
+                # collect_episodes gives an env whose episode ended a real recorder
+                trainer.recorders = [NothingRecorded() for _ in trainer.envs]
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def update_cost(threads, repeats=3):
+    config = main.parse_flags([f'THREADS={threads}'])
+    trainer = main.build_trainer(config, torch.device('cpu'))
+    rng = np.random.default_rng(0)
+    episodes = [main.Episode(rng.uniform(-1, 0.5, (5000, 2)).astype(np.float32),
+                             rng.integers(0, 3, 5000), -np.ones(5000, np.float32), False)
+                for _ in range(32)]
+    trainer.update_policy(episodes)    # warm-up
+    seconds = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        trainer.update_policy(episodes)
+        seconds.append(time.perf_counter() - start)
+    return statistics.median(seconds) / (32 * 5000) * 1e6
+
+
+def main_benchmark():
+    parser = argparse.ArgumentParser()
+    parser.add_argument('--rounds', type=int, default=15)
+    parser.add_argument('--steps', type=int, default=16_000)
+    parser.add_argument('flags', nargs='*', help='NAME=value flags for main.py')
+    args = parser.parse_args()
+    c = collector_costs(args.rounds, args.steps, args.flags)
+    print(f"collection, us per env step (median of {args.rounds} rounds of {args.steps:,} steps):")
+    for name, value in c.items():
+        print(f"  {name:<24} {value:6.2f}")
+    print(f"  => forward pass and sampling {c['full'] - c['no forward pass']:5.2f}, "
+          f"recording {c['no forward pass'] - c['no forward, no record']:5.2f}, "
+          f"env.step and the loop {c['no forward, no record']:5.2f}")
+    for threads in (1, 2):
+        print(f"update, us per batch step, THREADS={threads}: {update_cost(threads):5.2f}")
+
+
+if __name__ == '__main__':
+    main_benchmark()
