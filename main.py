@@ -750,7 +750,8 @@ def seed_everything(seed):
 
 def make_training_envs(config):
     # TRAIN_TIME_LIMIT replaces the 200-step limit during training only: within 200 steps a
-    # random policy never reaches the flag, so every return is -200 and there is nothing to learn.
+    # random policy almost never reaches the flag, so nearly every return is -200 and there is
+    # next to nothing to learn from.
     limit = config['TRAIN_TIME_LIMIT']
     # Gymnasium's passive env checker validates an env's API on its first steps, then only adds
     # a wrapper call to every step: off for the training envs (12% faster), on for evaluation.
