@@ -194,6 +194,16 @@ def test_ctrl_c_saves_the_checkpoint_and_exits_130(tiny, tmp_path):
 
 
 def test_ctrl_c_during_a_write_waits_until_the_file_is_whole(tmp_path):
+    # Ctrl-C raises KeyboardInterrupt (a shell that starts the tests in the background makes
+    # them ignore SIGINT instead)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        ctrl_c_during_a_write(tmp_path)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def ctrl_c_during_a_write(tmp_path):
     path = tmp_path / 'model.pth'
     path.write_bytes(b'old')
 
