@@ -50,7 +50,7 @@ LEARNING_RATE = 1e-3          # Adam learning rate of the policy network
 # What a real run needs
 SEED = 0                      # seeds python, numpy, torch and the training envs
 DEVICE = 'auto'               # 'auto' (cuda, then mps, then cpu), 'cpu', 'cuda' or 'mps'
-THREADS = 1                   # CPU threads of PyTorch (a run's numbers depend on it, as on SEED)
+THREADS = 1                   # CPU threads of PyTorch in an update (a run depends on it, as on SEED)
 ENV_ID = 'MountainCar-v0'     # the Gymnasium environment
 MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=False and RESUME
 PARAMS_PATH = 'params.pkl'    # tuned hyperparameters: written by FINETUNE, read by LOAD_PARAMS
@@ -390,7 +390,10 @@ class REINFORCE:
                 self.episode += len(episodes)
                 recent += episodes
                 if episodes:
-                    stats = self.update_policy(episodes)
+                    # Only the update is big enough to gain from more threads; the per-step
+                    # forward passes run on one, or a second thread would spin between them.
+                    with torch_threads(config['THREADS']):
+                        stats = self.update_policy(episodes)
                 seconds = time.perf_counter() - start
                 out_of_budget = (self.episode >= max_episodes or self.env_steps >= max_env_steps
                                  or seconds >= max_seconds)
@@ -775,11 +778,11 @@ def build_networks(config, env, device):
 
 def build_trainer(config, device):
     seed_everything(config['SEED'])
-    # A fixed thread count, not the machine's: the count changes how float sums are split, and
-    # so the whole run. One by default: a second thread makes an update faster (~1.3x on two
-    # cores) but spins on its core between updates, and two runs side by side on two cores,
-    # each with two threads, ran ten times slower.
-    torch.set_num_threads(config['THREADS'])
+    # Fixed thread counts, not the machine's: the count changes how float sums are split, and so
+    # the whole run. One thread outside updates (see REINFORCE.train): with two everywhere, the
+    # second spun on its core between calls, and two runs side by side on two cores ran ten
+    # times slower.
+    torch.set_num_threads(1)
     envs = make_training_envs(config)
     policy, value = build_networks(config, envs[0], device)
     return REINFORCE(envs, policy, value, config, device)
@@ -804,6 +807,16 @@ def atomic_write(path, write, by_name=False):
         finally:
             if os.path.exists(tmp_path):
                 os.remove(tmp_path)
+
+
+@contextlib.contextmanager
+def torch_threads(n):
+    """Lets PyTorch use n CPU threads inside the block, and one after it."""
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(1)
 
 
 @contextlib.contextmanager

@@ -7,6 +7,7 @@ Each measurement runs in a fresh subprocess (so peak RSS is its own), one after 
   raw      gymnasium's MountainCar-v0 with random actions: the ceiling
   ours     main.py's training (collection and updates), default flags, --steps env steps
            (--repeats runs, each between two raw ones: see the ratio line)
+  THREADS=2  the same with two threads in the update (collection always runs on one)
   ours@N   the same, on the first --common-steps steps only
   article  the article's loop (benchmarks/article_reinforce.py) on the same --common-steps steps;
            its O(T^2) return sum makes longer runs take hours
@@ -120,6 +121,7 @@ def main_benchmark():
     rows = [
         ('raw env, random actions', median_run(raws)),
         (f'main.py training, {args.steps:,} steps', median_run(ours_runs)),
+        (f'main.py training, THREADS=2, {args.steps:,} steps', measure('ours', args.steps, ['THREADS=2'])),
         (f'main.py training, first {args.common_steps:,} steps', measure('ours', args.common_steps)),
         (f'article loop, first {args.common_steps:,} steps', measure('article', args.common_steps)),
         (f'main.py, TRAIN_TIME_LIMIT=None, {args.long_steps:,} steps',
@@ -140,7 +142,7 @@ def main_benchmark():
               f"{r['peak_rss_mb']:>6.0f} MB  {notes}")
     print(f"main.py / raw env, {args.repeats} runs each between two raw ones: "
           + ', '.join(f'{r:.2f}x' for r in ratios) + f" (median {ratios[len(ratios) // 2]:.2f}x)")
-    ours_common, article_common = rate(rows[2][1]), rate(rows[3][1])
+    ours_common, article_common = rate(rows[3][1]), rate(rows[4][1])
     print(f"main.py / article on the same {args.common_steps:,} steps: {ours_common / article_common:.0f}x")
 
 
