@@ -110,18 +110,20 @@ def main_benchmark():
 
     # This shared machine's speed drifts by 10-20% over minutes. So main.py's run is measured
     # --repeats times, each between two measurements of the raw rate; a ratio divides main.py's
-    # rate by the mean of the two raw rates around it. Shown: the median ratio, and the median
-    # run of each kind.
-    raws, ours_runs, ratios = [measure('raw', 200_000)], [], []
+    # rate by the mean of the two raw rates around it (THREADS=2, two threads in the update, in
+    # the same rounds). Shown: every ratio and their median, and the median run of each kind.
+    raws, ours_runs, two_runs, ratios, two_ratios = [measure('raw', 200_000)], [], [], [], []
     for _ in range(args.repeats):
         ours_runs.append(measure('ours', args.steps))
+        two_runs.append(measure('ours', args.steps, ['THREADS=2']))
         raws.append(measure('raw', 200_000))
-        ratios.append(rate(ours_runs[-1]) / ((rate(raws[-2]) + rate(raws[-1])) / 2))
-    ratios.sort()
+        raw_rate = (rate(raws[-2]) + rate(raws[-1])) / 2
+        ratios.append(rate(ours_runs[-1]) / raw_rate)
+        two_ratios.append(rate(two_runs[-1]) / raw_rate)
     rows = [
         ('raw env, random actions', median_run(raws)),
         (f'main.py training, {args.steps:,} steps', median_run(ours_runs)),
-        (f'main.py training, THREADS=2, {args.steps:,} steps', measure('ours', args.steps, ['THREADS=2'])),
+        (f'main.py training, THREADS=2, {args.steps:,} steps', median_run(two_runs)),
         (f'main.py training, first {args.common_steps:,} steps', measure('ours', args.common_steps)),
         (f'article loop, first {args.common_steps:,} steps', measure('article', args.common_steps)),
         (f'main.py, TRAIN_TIME_LIMIT=None, {args.long_steps:,} steps',
@@ -140,8 +142,10 @@ def main_benchmark():
             notes = f"{r['episodes']} episode(s)"
         print(f"{name:<48} {r['steps']:>10,} {r['seconds']:>8.1f} {rate(r):>9,.0f} {rate(r) / raw_rate:>6.2f} "
               f"{r['peak_rss_mb']:>6.0f} MB  {notes}")
-    print(f"main.py / raw env, {args.repeats} runs each between two raw ones: "
-          + ', '.join(f'{r:.2f}x' for r in ratios) + f" (median {ratios[len(ratios) // 2]:.2f}x)")
+    for name, values in (('main.py', ratios), ('main.py THREADS=2', two_ratios)):
+        values = sorted(values)
+        print(f"{name} / raw env, {args.repeats} runs each between two raw ones: "
+              + ', '.join(f'{r:.2f}x' for r in values) + f" (median {values[len(values) // 2]:.2f}x)")
     ours_common, article_common = rate(rows[3][1]), rate(rows[4][1])
     print(f"main.py / article on the same {args.common_steps:,} steps: {ours_common / article_common:.0f}x")
 

@@ -66,12 +66,13 @@ def update_cost(threads, repeats=3):
     episodes = [main.Episode(rng.uniform(-1, 0.5, (5000, 2)).astype(np.float32),
                              rng.integers(0, 3, 5000), -np.ones(5000, np.float32), False)
                 for _ in range(32)]
-    trainer.update_policy(episodes)    # warm-up
     seconds = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        trainer.update_policy(episodes)
-        seconds.append(time.perf_counter() - start)
+    with main.torch_threads(threads):      # as REINFORCE.train runs an update
+        trainer.update_policy(episodes)    # warm-up
+        for _ in range(repeats):
+            start = time.perf_counter()
+            trainer.update_policy(episodes)
+            seconds.append(time.perf_counter() - start)
     return statistics.median(seconds) / (32 * 5000) * 1e6
 
 
