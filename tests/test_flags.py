@@ -38,6 +38,7 @@ def test_values_are_typed_by_the_default():
     ('GAMMA=None', 'GAMMA'),
     ('GAMMA=1.5', '(0, 1]'),
     ('NUM_ENVS=0', 'at least 1'),
+    ('THREADS=0', 'THREADS=0: must be at least 1'),
     ('DEVICE=tpu', 'DEVICE'),
     ('RENDER_MODE=rgb', 'RENDER_MODE'),
     ('ENV_ID=NoSuchEnv-v9', 'ENV_ID'),

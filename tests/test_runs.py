@@ -33,6 +33,19 @@ def test_same_seed_same_run(tiny):
     assert not torch.equal(params_of(a.policy_network), params_of(c.policy_network))
 
 
+def test_threads_apply_to_the_update_only(tiny, monkeypatch):
+    seen = []
+    update_policy = main.REINFORCE.update_policy
+
+    def spy(self, episodes):
+        seen.append(torch.get_num_threads())
+        return update_policy(self, episodes)
+    monkeypatch.setattr(main.REINFORCE, 'update_policy', spy)
+    trainer = tiny_trainer(tiny, 'THREADS=2')
+    assert trainer.updates > 0 and set(seen) == {2}
+    assert torch.get_num_threads() == 1          # collection and evaluation run on one
+
+
 def test_collector_counts_steps_and_respects_the_time_limit(tiny):
     trainer = tiny_trainer(tiny)
     episodes = trainer.collect_episodes(6)
