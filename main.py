@@ -48,7 +48,7 @@ GAMMA = 0.999                 # discount factor gamma in G_t = r_t + gamma * G_{
 LEARNING_RATE = 1e-3          # Adam learning rate of the policy network
 
 # What a real run needs
-SEED = 0                      # seeds python, numpy, torch and the training envs
+SEED = 0                      # seeds python, numpy, torch, the action sampler and the training envs
 DEVICE = 'auto'               # 'auto' (cuda, then mps, then cpu), 'cpu', 'cuda' or 'mps'
 THREADS = 1                   # CPU threads of PyTorch in an update (a run depends on it, as on SEED)
 ENV_ID = 'MountainCar-v0'     # the Gymnasium environment
