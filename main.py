@@ -50,7 +50,7 @@ LEARNING_RATE = 1e-3          # Adam learning rate of the policy network
 # What a real run needs
 SEED = 0                      # seeds python, numpy, torch, the action sampler and the training envs
 DEVICE = 'auto'               # 'auto' (cuda, then mps, then cpu), 'cpu', 'cuda' or 'mps'
-THREADS = 1                   # CPU threads of PyTorch in an update (a run depends on it, as on SEED)
+THREADS = 2                   # CPU threads of PyTorch in an update (a run depends on it, as on SEED)
 ENV_ID = 'MountainCar-v0'     # the Gymnasium environment
 MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=False and RESUME
 PARAMS_PATH = 'params.pkl'    # tuned hyperparameters: written by FINETUNE, read by LOAD_PARAMS

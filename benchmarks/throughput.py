@@ -7,7 +7,7 @@ Each measurement runs in a fresh subprocess (so peak RSS is its own), one after 
   raw      gymnasium's MountainCar-v0 with random actions: the ceiling
   ours     main.py's training (collection and updates), default flags, --steps env steps
            (--repeats runs, each between two raw ones: see the ratio line)
-  THREADS=2  the same with two threads in the update (collection always runs on one)
+  THREADS=1  the same with one thread in the update (collection always runs on one)
   ours@N   the same, on the first --common-steps steps only
   article  the article's loop (benchmarks/article_reinforce.py) on the same --common-steps steps;
            its O(T^2) return sum makes longer runs take hours
@@ -64,9 +64,8 @@ def worker_article(steps, extra=(), seed=0):
     import torch.optim as optim
     import gymnasium as gym
     import article_reinforce as article
-    import main
     torch.manual_seed(seed)
-    torch.set_num_threads(main.default_config()['THREADS'])   # as main.py trains
+    torch.set_num_threads(1)   # a second thread would spin between its per-step forward passes
     env = gym.make('MountainCar-v0')
     env.reset(seed=seed)
     policy = article.PolicyNetwork(2, 3, device=article.device)
@@ -110,12 +109,12 @@ def main_benchmark():
 
     # This shared machine's speed drifts by 10-20% over minutes. So main.py's run is measured
     # --repeats times, each between two measurements of the raw rate; a ratio divides main.py's
-    # rate by the mean of the two raw rates around it (THREADS=2, two threads in the update, in
+    # rate by the mean of the two raw rates around it (THREADS=1, one thread in the update, in
     # the same rounds). Shown: every ratio and their median, and the median run of each kind.
     raws, ours_runs, two_runs, ratios, two_ratios = [measure('raw', 200_000)], [], [], [], []
     for _ in range(args.repeats):
         ours_runs.append(measure('ours', args.steps))
-        two_runs.append(measure('ours', args.steps, ['THREADS=2']))
+        two_runs.append(measure('ours', args.steps, ['THREADS=1']))
         raws.append(measure('raw', 200_000))
         raw_rate = (rate(raws[-2]) + rate(raws[-1])) / 2
         ratios.append(rate(ours_runs[-1]) / raw_rate)
@@ -123,7 +122,7 @@ def main_benchmark():
     rows = [
         ('raw env, random actions', median_run(raws)),
         (f'main.py training, {args.steps:,} steps', median_run(ours_runs)),
-        (f'main.py training, THREADS=2, {args.steps:,} steps', median_run(two_runs)),
+        (f'main.py training, THREADS=1, {args.steps:,} steps', median_run(two_runs)),
         (f'main.py training, first {args.common_steps:,} steps', measure('ours', args.common_steps)),
         (f'article loop, first {args.common_steps:,} steps', measure('article', args.common_steps)),
         (f'main.py, TRAIN_TIME_LIMIT=None, {args.long_steps:,} steps',
@@ -142,7 +141,7 @@ def main_benchmark():
             notes = f"{r['episodes']} episode(s)"
         print(f"{name:<48} {r['steps']:>10,} {r['seconds']:>8.1f} {rate(r):>9,.0f} {rate(r) / raw_rate:>6.2f} "
               f"{r['peak_rss_mb']:>6.0f} MB  {notes}")
-    for name, values in (('main.py', ratios), ('main.py THREADS=2', two_ratios)):
+    for name, values in (('main.py', ratios), ('main.py THREADS=1', two_ratios)):
         values = sorted(values)
         print(f"{name} / raw env, {args.repeats} runs each between two raw ones: "
               + ', '.join(f'{r:.2f}x' for r in values) + f" (median {values[len(values) // 2]:.2f}x)")
