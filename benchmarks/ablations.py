@@ -11,7 +11,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from time_to_solve import seeds_and_flags, solve_one  # noqa: E402
+from time_to_solve import int_list_arg, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
 VARIANTS = [
@@ -30,18 +30,12 @@ VARIANTS = [
 ]
 
 
-def rows_and_flags(argv):
-    """Splits ROWS=0,3,... (some of the variants, by their place in VARIANTS) from the rest."""
-    rows = [a for a in argv if a.startswith('ROWS=')]
-    chosen = [int(i) for i in rows[-1][len('ROWS='):].split(',')] if rows else range(len(VARIANTS))
-    return [VARIANTS[i] for i in chosen], [a for a in argv if not a.startswith('ROWS=')]
-
-
 def main_benchmark(argv):
-    variants, argv = rows_and_flags(argv)
-    seeds, extra = seeds_and_flags(argv, [0])
+    # ROWS=0,3,...: some of the variants, by their place in VARIANTS
+    chosen, argv = int_list_arg(argv, 'ROWS', range(len(VARIANTS)))
+    seeds, extra = int_list_arg(argv, 'SEEDS', [0])
     rows = []
-    for name, flags in variants:
+    for name, flags in (VARIANTS[i] for i in chosen):
         for seed in seeds:
             rows.append((name, flags, solve_one(seed, [*BUDGET, *flags, *extra])))
     print("\n| change | flags | seed | steps to first eval >= -110 | steps at stop | seconds | held-out mean (1000 starts) | success |")

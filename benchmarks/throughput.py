@@ -111,18 +111,18 @@ def main_benchmark():
     # --repeats times, each between two measurements of the raw rate; a ratio divides main.py's
     # rate by the mean of the two raw rates around it (THREADS=1, one thread in the update, in
     # the same rounds). Shown: every ratio and their median, and the median run of each kind.
-    raws, ours_runs, two_runs, ratios, two_ratios = [measure('raw', 200_000)], [], [], [], []
+    raws, ours_runs, one_thread_runs, ratios, one_thread_ratios = [measure('raw', 200_000)], [], [], [], []
     for _ in range(args.repeats):
         ours_runs.append(measure('ours', args.steps))
-        two_runs.append(measure('ours', args.steps, ['THREADS=1']))
+        one_thread_runs.append(measure('ours', args.steps, ['THREADS=1']))
         raws.append(measure('raw', 200_000))
         raw_rate = (rate(raws[-2]) + rate(raws[-1])) / 2
         ratios.append(rate(ours_runs[-1]) / raw_rate)
-        two_ratios.append(rate(two_runs[-1]) / raw_rate)
+        one_thread_ratios.append(rate(one_thread_runs[-1]) / raw_rate)
     rows = [
         ('raw env, random actions', median_run(raws)),
         (f'main.py training, {args.steps:,} steps', median_run(ours_runs)),
-        (f'main.py training, THREADS=1, {args.steps:,} steps', median_run(two_runs)),
+        (f'main.py training, THREADS=1, {args.steps:,} steps', median_run(one_thread_runs)),
         (f'main.py training, first {args.common_steps:,} steps', measure('ours', args.common_steps)),
         (f'article loop, first {args.common_steps:,} steps', measure('article', args.common_steps)),
         (f'main.py, TRAIN_TIME_LIMIT=None, {args.long_steps:,} steps',
@@ -141,7 +141,7 @@ def main_benchmark():
             notes = f"{r['episodes']} episode(s)"
         print(f"{name:<48} {r['steps']:>10,} {r['seconds']:>8.1f} {rate(r):>9,.0f} {rate(r) / raw_rate:>6.2f} "
               f"{r['peak_rss_mb']:>6.0f} MB  {notes}")
-    for name, values in (('main.py', ratios), ('main.py THREADS=1', two_ratios)):
+    for name, values in (('main.py', ratios), ('main.py THREADS=1', one_thread_ratios)):
         values = sorted(values)
         print(f"{name} / raw env, {args.repeats} runs each between two raw ones: "
               + ', '.join(f'{r:.2f}x' for r in values) + f" (median {values[len(values) // 2]:.2f}x)")

@@ -42,19 +42,19 @@ def describe(values, fmt):
     return f"median {fmt(statistics.median(values))}, range {fmt(min(values))} .. {fmt(max(values))}"
 
 
-def seeds_and_flags(argv, seeds):
-    """Splits SEEDS=0,1,... (replacing the default seeds) from the NAME=value flags for main.py."""
-    extra = []
+def int_list_arg(argv, name, default):
+    """Splits NAME=0,1,... (replacing default; the last one wins) from the other arguments."""
+    values, rest = list(default), []
     for arg in argv:
-        if arg.startswith('SEEDS='):
-            seeds = [int(s) for s in arg[len('SEEDS='):].split(',')]
+        if arg.startswith(f'{name}='):
+            values = [int(v) for v in arg[len(name) + 1:].split(',')]
         else:
-            extra.append(arg)
-    return seeds, extra
+            rest.append(arg)
+    return values, rest
 
 
 def main_benchmark(argv):
-    seeds, extra = seeds_and_flags(argv, [0, 1, 2, 3, 4])
+    seeds, extra = int_list_arg(argv, 'SEEDS', [0, 1, 2, 3, 4])
     rows = [solve_one(seed, extra) for seed in seeds]
     print("\nseed | steps to first eval >= -110 | seconds | steps at stop | seconds | held-out mean (1000) | success")
     for r in rows:

@@ -60,8 +60,7 @@ def collector_costs(rounds, steps, flags):
 
 
 def update_cost(threads, repeats=3):
-    config = main.parse_flags([f'THREADS={threads}'])
-    trainer = main.build_trainer(config, torch.device('cpu'))
+    trainer = main.build_trainer(main.parse_flags([]), torch.device('cpu'))
     rng = np.random.default_rng(0)
     episodes = [main.Episode(rng.uniform(-1, 0.5, (5000, 2)).astype(np.float32),
                              rng.integers(0, 3, 5000), -np.ones(5000, np.float32), False)

@@ -209,14 +209,6 @@ def test_ctrl_c_saves_the_checkpoint_and_exits_130(tiny, tmp_path):
 def test_ctrl_c_during_a_write_waits_until_the_file_is_whole(tmp_path):
     # Ctrl-C raises KeyboardInterrupt (a shell that starts the tests in the background makes
     # them ignore SIGINT instead)
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        ctrl_c_during_a_write(tmp_path)
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-def ctrl_c_during_a_write(tmp_path):
     path = tmp_path / 'model.pth'
     path.write_bytes(b'old')
 
@@ -224,8 +216,12 @@ def ctrl_c_during_a_write(tmp_path):
         f.write(b'new, ')
         signal.raise_signal(signal.SIGINT)      # Ctrl-C halfway through the write
         f.write(b'whole')
-    with pytest.raises(KeyboardInterrupt):
-        main.atomic_write(str(path), write)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            main.atomic_write(str(path), write)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert path.read_bytes() == b'new, whole'
     assert os.listdir(tmp_path) == ['model.pth']   # no temporary file left behind
 
