@@ -64,11 +64,14 @@ MAX_ENV_STEPS = 20_000_000    # most environment steps of training
 MAX_TRAIN_SECONDS = 540.0     # most seconds of training (keeps a default run under 10 minutes)
 STOP_RETURN = -105.0          # stop once an evaluation averages at least this; None: never
 EVAL_INTERVAL = 50_000        # evaluate (and print a line) every this many env steps
+EVAL_GIVE_UP = True           # True: an evaluation ends once it can no longer pass (same verdict)
 
 # What makes REINFORCE work on MountainCar (each is measured in README.md)
 TRAIN_TIME_LIMIT = 5000       # steps before a training episode is cut off; None: never (article)
+BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of the cut; False: 0
 NUM_ENVS = 32                 # environments stepped side by side, one batched forward pass
-EPISODES_PER_UPDATE = 32      # finished episodes in each policy update (the article: 1)
+EPISODES_PER_UPDATE = 32      # fewest finished episodes in each policy update (the article: 1)
+UPDATE_STEPS = 1              # fewest env steps in those episodes, all told, in each update
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
 VALUE_LEARNING_RATE = 3e-3    # Adam learning rate of the value network
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
@@ -178,14 +181,15 @@ class ValueNetwork(nn.Module):
 # 3.2 The reward function: discounted rewards
 # ==========================================================================================
 
-def compute_discounted_rewards(rewards, gamma):
+def compute_discounted_rewards(rewards, gamma, final_value=0.0):
     """3.2.2: the return G_t = sum_k gamma^k r_{t+k} for every step, in one backward pass.
 
     The article's update_policy summed the series afresh at every step, O(T^2): minutes for
-    one long early episode. The recurrence below is O(T).
+    one long early episode. The recurrence below is O(T). final_value is G_T, what the episode
+    would still have earned after its last step: 0 at the goal, V(s_T) where a time limit cut it.
     """
     returns = np.empty(len(rewards), dtype=np.float32)
-    cumulative_reward = 0.0
+    cumulative_reward = final_value
     for t in reversed(range(len(rewards))):
         cumulative_reward = rewards[t] + gamma * cumulative_reward  # G_t = r_t + gamma * G_{t+1}
         returns[t] = cumulative_reward
@@ -203,13 +207,16 @@ class Episode:
     actions: np.ndarray       # (T,) int64
     rewards: np.ndarray       # (T,) float32
     terminated: bool          # True: reached the goal; False: cut off by the time limit
+    final_observation: np.ndarray  # (state_dim,) s_T, the state after the last step
+    first_update: int         # policy updates made before its first step (its lag is counted from it)
 
 
 class EpisodeRecorder:
     """The steps of one episode in progress, kept as packed float32 (no Python object per step),
     so that an episode of tens of thousands of steps costs kilobytes, not megabytes."""
 
-    def __init__(self):
+    def __init__(self, first_update):
+        self.first_update = first_update
         self.observations = array.array('f')
         self.actions = array.array('q')
         self.rewards = array.array('f')
@@ -219,12 +226,14 @@ class EpisodeRecorder:
         self.actions.append(action)
         self.rewards.append(reward)
 
-    def finish(self, terminated, state_dim):
+    def finish(self, terminated, final_observation, state_dim):
         return Episode(
             observations=np.frombuffer(self.observations, dtype=np.float32).reshape(-1, state_dim),
             actions=np.frombuffer(self.actions, dtype=np.int64),
             rewards=np.frombuffer(self.rewards, dtype=np.float32),
             terminated=terminated,
+            final_observation=final_observation,
+            first_update=self.first_update,
         )
 
 
@@ -278,7 +287,7 @@ class REINFORCE:
         seed = self.config['SEED']
         self.observations = np.stack(
             [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(self.envs)])
-        self.recorders = [EpisodeRecorder() for _ in self.envs]
+        self.recorders = [EpisodeRecorder(self.updates) for _ in self.envs]
 
     @torch.no_grad()
     def sample_actions(self, observations):
@@ -293,8 +302,9 @@ class REINFORCE:
         u = self.rng.random((len(action_probs), 1))
         return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
 
-    def collect_episodes(self, n_episodes, max_env_steps=float('inf')):
-        """Steps all envs in lockstep until n_episodes have finished, and returns them.
+    def collect_episodes(self, n_episodes, min_steps=1, max_env_steps=float('inf')):
+        """Steps all envs in lockstep until n_episodes, of min_steps steps in all, have
+        finished, and returns them.
 
         Returns fewer once the step budget max_env_steps is spent (Monte Carlo needs whole
         episodes, so the unfinished ones are never used for an update).
@@ -307,16 +317,18 @@ class REINFORCE:
         """
         if self.observations is None:
             self.start_envs()
-        finished = []
-        while len(finished) < n_episodes and self.env_steps < max_env_steps:
+        finished, finished_steps = [], 0
+        while ((len(finished) < n_episodes or finished_steps < min_steps)
+               and self.env_steps < max_env_steps):
             actions = self.sample_actions(self.observations).tolist()  # plain ints step faster
             for i, (env, action, recorder) in enumerate(zip(self.envs, actions, self.recorders)):
                 next_observation, reward, terminated, truncated, _ = env.step(action)
                 recorder.add(self.observations[i], action, reward)
                 # The article ended episodes on `terminated` only; `truncated` ends them too.
                 if terminated or truncated:
-                    finished.append(recorder.finish(terminated, self.state_dim))
-                    self.recorders[i] = EpisodeRecorder()
+                    finished.append(recorder.finish(terminated, next_observation, self.state_dim))
+                    finished_steps += len(recorder.actions)
+                    self.recorders[i] = EpisodeRecorder(self.updates)
                     next_observation, _ = env.reset()
                 self.observations[i] = next_observation
             self.env_steps += len(self.envs)
@@ -328,8 +340,10 @@ class REINFORCE:
         """One gradient step of the policy (and of the baseline) on a batch of episodes."""
         observations = torch.from_numpy(np.concatenate([e.observations for e in episodes]))
         actions = torch.from_numpy(np.concatenate([e.actions for e in episodes]))
+        final_values = self.final_values(episodes)
         returns = torch.from_numpy(np.concatenate(
-            [compute_discounted_rewards(e.rewards.tolist(), self.gamma) for e in episodes]))
+            [compute_discounted_rewards(e.rewards.tolist(), self.gamma, v)
+             for e, v in zip(episodes, final_values)]))
         observations, actions, returns = (x.to(self.device) for x in (observations, actions, returns))
 
         self.optimizer.zero_grad()
@@ -349,8 +363,25 @@ class REINFORCE:
         self.optimizer.step()
         if self.config['BASELINE']:
             self.value_optimizer.step()
+        # The lag: how many updates older than this one the policy was that began each episode.
+        lag = np.mean([self.updates - e.first_update for e in episodes])
         self.updates += 1
-        return {'entropy': entropy}
+        return {'entropy': entropy, 'lag': lag}
+
+    @torch.no_grad()
+    def final_values(self, episodes):
+        """G_T of every episode: 0 where it reached the goal (nothing more to earn), and where
+        the training time limit cut it, V(s_T), the return expected from the state it was cut
+        in. A time limit is not the end of the task: counting the missing tail as 0 made the
+        last ~1,000 steps before every cut look nearly free (G ~ -100 instead of ~ -1,000)."""
+        values = [0.0] * len(episodes)
+        cut = [i for i, e in enumerate(episodes) if not e.terminated]
+        if self.config['BOOTSTRAP_CUT'] and self.config['BASELINE'] and cut:
+            states = torch.from_numpy(np.stack([episodes[i].final_observation for i in cut]))
+            v = self.value_network(states.to(self.device)) * self.config['RETURN_SCALE']
+            for i, value in zip(cut, v.tolist()):
+                values[i] = value
+        return values
 
     def fit_baseline(self, observations, returns):
         """b(s_t) = V(s_t) * RETURN_SCALE for every step (zero without a baseline), and the
@@ -382,11 +413,12 @@ class REINFORCE:
         next_eval = self.env_steps + config['EVAL_INTERVAL']
         threshold = reward_threshold(config['ENV_ID'])
         recent = []                 # episodes finished since the last printed line
-        stats = {'entropy': float('nan')}
+        stats = {'entropy': float('nan'), 'lag': float('nan')}
         last_line = (start, self.env_steps)
         try:
             while True:
-                episodes = self.collect_episodes(config['EPISODES_PER_UPDATE'], max_env_steps)
+                episodes = self.collect_episodes(config['EPISODES_PER_UPDATE'], config['UPDATE_STEPS'],
+                                                 max_env_steps)
                 self.episode += len(episodes)
                 recent += episodes
                 if episodes:
@@ -400,13 +432,15 @@ class REINFORCE:
                 if self.env_steps < next_eval and not out_of_budget:
                     continue
                 next_eval = self.env_steps + config['EVAL_INTERVAL']
-                result = self.validate()
+                # the lower of the two marks, so the log still shows when -110 was first reached
+                stop = config['STOP_RETURN']
+                result = self.validate(threshold if stop is None else min(threshold, stop))
                 record = {'episode': self.episode, 'env_steps': self.env_steps,
                           'seconds': seconds, 'updates': self.updates, **result}
                 self.history.append(record)
                 if not quiet:
                     rate = (self.env_steps - last_line[1]) / (time.perf_counter() - last_line[0])
-                    print(progress_line(record, recent, rate, stats['entropy']), flush=True)
+                    print(progress_line(record, recent, rate, stats), flush=True)
                     if threshold is not None and result['mean'] >= threshold and \
                             all(r['mean'] < threshold for r in self.history[:-1]):
                         print(f"  first evaluation at or above the env's threshold ({threshold:g}) "
@@ -428,19 +462,22 @@ class REINFORCE:
             raise
         return self.history
 
-    def validate(self):
-        """A greedy evaluation on the next EVAL_EPISODES validation seeds: fresh ones each time."""
+    def validate(self, pass_mark=None):
+        """A greedy evaluation on the next EVAL_EPISODES validation seeds: fresh ones each time.
+        With EVAL_GIVE_UP, it ends as soon as its mean can no longer reach pass_mark."""
         first_seed = self.config['VALIDATION_SEED'] + self.validation_episodes
         self.validation_episodes += self.config['EVAL_EPISODES']
+        if not self.config['EVAL_GIVE_UP']:
+            pass_mark = None
         return evaluate_policy(self.policy_network, self.config['ENV_ID'], self.config['EVAL_EPISODES'],
-                               first_seed, self.device)
+                               first_seed, self.device, pass_mark)
 
     def reached_stop_return(self, result, quiet):
         stop = self.config['STOP_RETURN']
         if stop is None or result['mean'] < stop:
             return False
         # The best of many noisy evaluations overstates the policy: confirm on fresh seeds.
-        confirmation = self.validate()
+        confirmation = self.validate(pass_mark=stop)
         if not quiet:
             verdict = 'Stopping' if confirmation['mean'] >= stop else 'Not confirmed, going on'
             print(f"{verdict}: evaluation {result['mean']:.1f} reached STOP_RETURN ({stop:g}); "
@@ -481,15 +518,16 @@ class REINFORCE:
         self.updates = checkpoint['updates']
 
 
-def progress_line(record, episodes, steps_per_second, entropy):
+def progress_line(record, episodes, steps_per_second, stats):
     lengths = [len(e.rewards) for e in episodes] or [float('nan')]
     returns = [float(e.rewards.sum()) for e in episodes] or [float('nan')]
     success = np.mean([e.terminated for e in episodes]) if episodes else float('nan')
     return (f"steps {record['env_steps']:>10,} | episodes {record['episode']:>6,} | "
             f"return {np.mean(returns):8.1f} | length {np.mean(lengths):7.0f} | "
-            f"success {success:4.0%} | entropy {entropy:4.2f} | "
+            f"success {success:4.0%} | entropy {stats['entropy']:4.2f} | lag {stats['lag']:4.1f} | "
             f"{steps_per_second:7,.0f} steps/s | {record['seconds']:6.1f} s | "
-            f"eval {record['mean']:7.1f} +- {record['std']:5.1f} ({record['success']:4.0%})")
+            + (f"eval {record['mean']:7.1f} +- {record['std']:5.1f} ({record['success']:4.0%})"
+               if record['complete'] else f"eval below {record['mean']:.1f}, given up"))
 
 
 # ==========================================================================================
@@ -502,17 +540,21 @@ def greedy_actions(policy_network, observations, device):
     return policy_network(states).argmax(dim=-1).cpu().numpy()
 
 
-def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'):
+def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu', pass_mark=None):
     """Greedy returns of n_episodes episodes, on seeds first_seed, first_seed + 1, ...
 
     The envs are the unmodified env (its 200-step limit and reward), stepped side by side.
+    With a pass_mark, it gives up as soon as the mean return can no longer reach it: every
+    reward of MountainCar-v0 is -1, so a return so far is at least the final one, and once
+    their mean is below pass_mark no remaining step can lift it back. An untrained policy's
+    evaluation then ends after 111 steps instead of 200, with the same pass or fail.
     """
     envs = [gym.make(env_id) for _ in range(n_episodes)]
     observations = np.stack([env.reset(seed=first_seed + i)[0] for i, env in enumerate(envs)])
     returns = [0.0] * n_episodes
     reached_goal = [False] * n_episodes
     running = list(range(n_episodes))     # the envs whose episode has not ended
-    while running:
+    while running and (pass_mark is None or np.mean(returns) >= pass_mark):
         actions = greedy_actions(policy_network, observations[running], device).tolist()
         still_running = []
         for i, action in zip(running, actions):
@@ -525,8 +567,10 @@ def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'
         running = still_running
     for env in envs:
         env.close()
+    # complete=False: given up, and 'mean' is an upper bound of what the full evaluation scores
     return {'mean': float(np.mean(returns)), 'std': float(np.std(returns)),
-            'success': float(np.mean(reached_goal)), 'returns': returns, 'first_seed': first_seed}
+            'success': float(np.mean(reached_goal)), 'returns': returns, 'first_seed': first_seed,
+            'complete': not running}
 
 
 def reward_threshold(env_id):
@@ -700,7 +744,7 @@ def check_config(config):
     require(0 < config['GAMMA'] <= 1, f"GAMMA={config['GAMMA']}: must be in (0, 1]")
     for name in ('LEARNING_RATE', 'VALUE_LEARNING_RATE', 'RETURN_SCALE'):
         require(config[name] > 0, f"{name}={config[name]}: must be > 0")
-    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'EVAL_EPISODES', 'EVAL_INTERVAL', 'HIDDEN_DIM',
+    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'UPDATE_STEPS', 'EVAL_EPISODES', 'EVAL_INTERVAL', 'HIDDEN_DIM',
                  'TRAINING_EPISODES', 'MAX_ENV_STEPS', 'FINETUNE_TRIALS', 'FINETUNE_STEPS'):
         require(config[name] >= 1, f"{name}={config[name]}: must be at least 1")
     require(config['ENTROPY_COEF'] >= 0, f"ENTROPY_COEF={config['ENTROPY_COEF']}: must be >= 0")

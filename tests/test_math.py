@@ -26,6 +26,36 @@ def test_discounted_rewards_of_mountaincar_steps():
     assert main.compute_discounted_rewards([], gamma).shape == (0,)
 
 
+def test_a_cut_episode_returns_end_with_the_final_value():
+    # G_t = sum_{k < T - t} gamma^k r_{t+k} + gamma^(T - t) * G_T, with G_T = V(s_T) at a cut
+    rewards, gamma, final_value = [-1.0, -1.0, 2.0, -1.0], 0.9, -7.5
+    got = main.compute_discounted_rewards(rewards, gamma, final_value)
+    T = len(rewards)
+    want = [sum(gamma ** k * rewards[t + k] for k in range(T - t)) + gamma ** (T - t) * final_value
+            for t in range(T)]
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+
+
+def episode(T, terminated, rng):
+    return main.Episode(rng.normal(size=(T, 2)).astype(np.float32), rng.integers(0, 3, T),
+                        -np.ones(T, dtype=np.float32), terminated,
+                        final_observation=rng.normal(size=2).astype(np.float32), first_update=0)
+
+
+@pytest.mark.parametrize('bootstrap', [True, False])
+def test_only_cut_episodes_bootstrap_from_the_value_of_their_last_state(tiny, bootstrap):
+    trainer = main.build_trainer(main.parse_flags([*tiny, f'BOOTSTRAP_CUT={bootstrap}']),
+                                 torch.device('cpu'))
+    rng = np.random.default_rng(0)
+    cut, reached = episode(5, False, rng), episode(3, True, rng)
+    got = trainer.final_values([cut, reached, cut])
+    with torch.no_grad():
+        v = trainer.value_network(torch.from_numpy(cut.final_observation[None]))[0].item()
+    want = v * trainer.config['RETURN_SCALE'] if bootstrap else 0.0
+    assert got[1] == 0.0                       # the goal: nothing more to earn
+    assert got[0] == pytest.approx(want) and got[2] == pytest.approx(want)
+
+
 # A two-step problem small enough to enumerate: start state s0; the first action a0 leads to
 # one of three states; the second action ends the episode. Rewards depend on state and action.
 S0 = torch.tensor([0.3, -0.2])
@@ -133,8 +163,7 @@ def test_update_is_the_same_in_chunks(tiny, monkeypatch):
         monkeypatch.setattr(main, 'UPDATE_CHUNK', chunk)
         trainer = main.build_trainer(main.parse_flags(tiny), torch.device('cpu'))
         rng = np.random.default_rng(0)
-        episodes = [main.Episode(rng.normal(size=(T, 2)).astype(np.float32), rng.integers(0, 3, T),
-                                 -np.ones(T, dtype=np.float32), True) for T in (700, 300, 1000)]
+        episodes = [episode(T, terminated, rng) for T, terminated in ((700, True), (300, False), (1000, True))]
         trainer.update_policy(episodes)
         return torch.cat([p.detach().flatten() for p in trainer.policy_network.parameters()])
     torch.testing.assert_close(one_update(256), one_update(1 << 20), rtol=1e-5, atol=1e-6)

@@ -57,6 +57,21 @@ def test_collector_counts_steps_and_respects_the_time_limit(tiny):
         assert set(np.unique(e.actions)) <= {0, 1, 2}
 
 
+def test_collector_keeps_the_state_after_the_last_step(tiny):
+    trainer = tiny_trainer(tiny)
+    episodes = trainer.collect_episodes(3, min_steps=2000)
+    assert len(episodes) >= 3 and sum(len(e.rewards) for e in episodes) >= 2000
+    env = main.gym.make('MountainCar-v0').unwrapped
+    env.reset(seed=0)
+    for e in episodes:
+        assert e.first_update <= trainer.updates
+        # s_T is what the env gives for the last action from the last recorded state
+        env.state = e.observations[-1].astype(np.float64)
+        final_observation, _, terminated, _, _ = env.step(int(e.actions[-1]))
+        np.testing.assert_allclose(e.final_observation, final_observation, rtol=1e-6)
+        assert terminated == e.terminated
+
+
 def test_train_save_load_and_resume(tiny, tmp_path):
     model = tmp_path / 'model' / 'model.pth'
     result = run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
@@ -237,3 +252,24 @@ def test_a_failed_write_keeps_the_old_file(tmp_path):
         main.atomic_write(str(path), write)
     assert path.read_bytes() == b'old'
     assert os.listdir(tmp_path) == ['model.pth']
+
+
+class PushWithVelocity(torch.nn.Module):
+    """A fixed policy that scores about -120: push in the direction the car is moving."""
+
+    def forward(self, x):
+        push_right = (x[:, 1] >= 0).long()
+        return torch.nn.functional.one_hot(push_right * 2, 3).float()
+
+
+@pytest.mark.parametrize('pass_mark', [-110.0, -119.0, -150.0])
+def test_an_evaluation_gives_up_only_when_it_cannot_pass(pass_mark):
+    policy = PushWithVelocity()
+    full = main.evaluate_policy(policy, 'MountainCar-v0', 40, 7)
+    early = main.evaluate_policy(policy, 'MountainCar-v0', 40, 7, pass_mark=pass_mark)
+    assert full['complete'] and (early['mean'] >= pass_mark) == (full['mean'] >= pass_mark)
+    if early['complete']:
+        assert early == full
+    else:   # the returns so far bound the final ones from above
+        assert early['mean'] < pass_mark and early['mean'] >= full['mean']
+        assert all(a >= b for a, b in zip(early['returns'], full['returns']))
