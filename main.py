@@ -44,7 +44,7 @@ SAVE_VIDEO = True             # True: record one greedy episode of the trained c
 RENDER_MODE = None            # None: no window; 'human': show greedy episodes in a window
 TRAINING_EPISODES = 100_000   # most training episodes in a run (the run usually stops sooner)
 FINETUNE_TRIALS = 20          # Optuna trials when FINETUNE=True
-GAMMA = 0.999                 # discount factor gamma in G_t = r_t + gamma * G_{t+1}
+GAMMA = 0.995                 # discount factor gamma in G_t = r_t + gamma * G_{t+1}
 LEARNING_RATE = 1e-3          # Adam learning rate of the policy network
 
 # What a real run needs
@@ -63,6 +63,7 @@ EVAL_EPISODES = 100           # greedy episodes in each evaluation, on seeds nev
 MAX_ENV_STEPS = 20_000_000    # most environment steps of training
 MAX_TRAIN_SECONDS = 540.0     # most seconds of training (keeps a default run under 10 minutes)
 STOP_RETURN = -105.0          # stop once an evaluation averages at least this; None: never
+CONFIRM_EPISODES = 500        # greedy episodes, on fresh seeds, that must confirm STOP_RETURN
 EVAL_INTERVAL = 50_000        # evaluate (and print a line) every this many env steps
 EVAL_GIVE_UP = True           # True: an evaluation ends once it can no longer pass (same verdict)
 
@@ -70,13 +71,14 @@ EVAL_GIVE_UP = True           # True: an evaluation ends once it can no longer p
 TRAIN_TIME_LIMIT = 5000       # steps before a training episode is cut off; None: never (article)
 BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of the cut; False: 0
 NUM_ENVS = 32                 # environments stepped side by side, one batched forward pass
-EPISODES_PER_UPDATE = 32      # fewest finished episodes in each policy update (the article: 1)
-UPDATE_STEPS = 1              # fewest env steps in those episodes, all told, in each update
+EPISODES_PER_UPDATE = 32      # update once this many episodes have finished (the article: 1) ...
+UPDATE_STEPS = 16_384         # ... or once the finished ones hold this many steps; None: no cap
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
 VALUE_LEARNING_RATE = 3e-3    # Adam learning rate of the value network
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
 NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0, std 1
 ENTROPY_COEF = 0.01           # weight of the entropy bonus that keeps the policy exploring
+SUCCESS_GUARD = True          # True: a batch where no episode reached the goal trains only H(pi)
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
 HIDDEN_DIM = 128              # units in each hidden layer (the article: 128)
 FINETUNE_STEPS = 4_000_000    # most env steps of training in each Optuna trial
@@ -86,7 +88,8 @@ VALIDATION_SEED = 1_000_000   # periodic evaluations during training and Optuna'
 TEST_SEED = 2_000_000         # the final evaluation of a run
 
 # Flags whose default is None, with the type of the value they take otherwise
-OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': float}
+OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': float,
+                  'UPDATE_STEPS': int}
 RENDER_MODES = (None, 'human')
 DEVICES = ('auto', 'cpu', 'cuda', 'mps')
 # Steps per forward/backward pass in an update: bounds the memory an update needs.
@@ -302,9 +305,9 @@ class REINFORCE:
         u = self.rng.random((len(action_probs), 1))
         return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
 
-    def collect_episodes(self, n_episodes, min_steps=1, max_env_steps=float('inf')):
-        """Steps all envs in lockstep until n_episodes, of min_steps steps in all, have
-        finished, and returns them.
+    def collect_episodes(self, n_episodes, max_steps=None, max_env_steps=float('inf')):
+        """Steps all envs in lockstep until n_episodes have finished, or fewer that hold
+        max_steps steps in all, and returns them.
 
         Returns fewer once the step budget max_env_steps is spent (Monte Carlo needs whole
         episodes, so the unfinished ones are never used for an update).
@@ -318,7 +321,7 @@ class REINFORCE:
         if self.observations is None:
             self.start_envs()
         finished, finished_steps = [], 0
-        while ((len(finished) < n_episodes or finished_steps < min_steps)
+        while (len(finished) < n_episodes and (max_steps is None or finished_steps < max_steps)
                and self.env_steps < max_env_steps):
             actions = self.sample_actions(self.observations).tolist()  # plain ints step faster
             for i, (env, action, recorder) in enumerate(zip(self.envs, actions, self.recorders)):
@@ -350,6 +353,12 @@ class REINFORCE:
         self.value_optimizer.zero_grad()
         baseline = self.fit_baseline(observations, returns)
         advantages = self.compute_advantages(returns, baseline)
+        if self.config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
+            # Every episode was cut before the goal: the returns differ only by noise, which
+            # standardising would blow up to full-size steps that push pi anywhere (with 16 envs
+            # it drifted off uniform and never reached the goal again). The entropy bonus alone
+            # pulls pi back toward uniform, whose random walk does reach the goal.
+            advantages = torch.zeros_like(advantages)
         # The article kept the autograd graph of every step of an episode alive until its end.
         # We recompute log pi(a_t|s_t) here in chunks: memory no longer grows with episode length,
         # and the gradients add up to those of the whole batch.
@@ -434,7 +443,7 @@ class REINFORCE:
                 next_eval = self.env_steps + config['EVAL_INTERVAL']
                 # the lower of the two marks, so the log still shows when -110 was first reached
                 stop = config['STOP_RETURN']
-                result = self.validate(threshold if stop is None else min(threshold, stop))
+                result = self.validate(pass_mark=threshold if stop is None else min(threshold, stop))
                 record = {'episode': self.episode, 'env_steps': self.env_steps,
                           'seconds': seconds, 'updates': self.updates, **result}
                 self.history.append(record)
@@ -462,22 +471,24 @@ class REINFORCE:
             raise
         return self.history
 
-    def validate(self, pass_mark=None):
-        """A greedy evaluation on the next EVAL_EPISODES validation seeds: fresh ones each time.
-        With EVAL_GIVE_UP, it ends as soon as its mean can no longer reach pass_mark."""
+    def validate(self, n_episodes=None, pass_mark=None):
+        """A greedy evaluation on the next n_episodes (EVAL_EPISODES) validation seeds: fresh
+        ones each time. With EVAL_GIVE_UP, it ends once its mean can no longer reach pass_mark."""
+        n_episodes = n_episodes or self.config['EVAL_EPISODES']
         first_seed = self.config['VALIDATION_SEED'] + self.validation_episodes
-        self.validation_episodes += self.config['EVAL_EPISODES']
+        self.validation_episodes += n_episodes
         if not self.config['EVAL_GIVE_UP']:
             pass_mark = None
-        return evaluate_policy(self.policy_network, self.config['ENV_ID'], self.config['EVAL_EPISODES'],
+        return evaluate_policy(self.policy_network, self.config['ENV_ID'], n_episodes,
                                first_seed, self.device, pass_mark)
 
     def reached_stop_return(self, result, quiet):
         stop = self.config['STOP_RETURN']
         if stop is None or result['mean'] < stop:
             return False
-        # The best of many noisy evaluations overstates the policy: confirm on fresh seeds.
-        confirmation = self.validate(pass_mark=stop)
+        # The best of many noisy evaluations overstates the policy: confirm on fresh seeds, on
+        # more of them (100 greedy returns have a standard error of about 1.2; 500, about 0.5).
+        confirmation = self.validate(self.config['CONFIRM_EPISODES'], pass_mark=stop)
         if not quiet:
             verdict = 'Stopping' if confirmation['mean'] >= stop else 'Not confirmed, going on'
             print(f"{verdict}: evaluation {result['mean']:.1f} reached STOP_RETURN ({stop:g}); "
@@ -744,13 +755,16 @@ def check_config(config):
     require(0 < config['GAMMA'] <= 1, f"GAMMA={config['GAMMA']}: must be in (0, 1]")
     for name in ('LEARNING_RATE', 'VALUE_LEARNING_RATE', 'RETURN_SCALE'):
         require(config[name] > 0, f"{name}={config[name]}: must be > 0")
-    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'UPDATE_STEPS', 'EVAL_EPISODES', 'EVAL_INTERVAL', 'HIDDEN_DIM',
-                 'TRAINING_EPISODES', 'MAX_ENV_STEPS', 'FINETUNE_TRIALS', 'FINETUNE_STEPS'):
+    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'EVAL_EPISODES', 'CONFIRM_EPISODES',
+                 'EVAL_INTERVAL', 'HIDDEN_DIM', 'TRAINING_EPISODES', 'MAX_ENV_STEPS', 'FINETUNE_TRIALS',
+                 'FINETUNE_STEPS'):
         require(config[name] >= 1, f"{name}={config[name]}: must be at least 1")
     require(config['ENTROPY_COEF'] >= 0, f"ENTROPY_COEF={config['ENTROPY_COEF']}: must be >= 0")
     require(config['MAX_TRAIN_SECONDS'] > 0, f"MAX_TRAIN_SECONDS={config['MAX_TRAIN_SECONDS']}: must be > 0")
     require(config['TRAIN_TIME_LIMIT'] is None or config['TRAIN_TIME_LIMIT'] >= 1,
             f"TRAIN_TIME_LIMIT={config['TRAIN_TIME_LIMIT']}: must be at least 1, or None")
+    require(config['UPDATE_STEPS'] is None or config['UPDATE_STEPS'] >= 1,
+            f"UPDATE_STEPS={config['UPDATE_STEPS']}: must be at least 1, or None")
     require(config['SEED'] >= 0, f"SEED={config['SEED']}: must be >= 0")
     try:
         spec = gym.spec(config['ENV_ID'])

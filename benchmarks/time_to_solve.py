@@ -7,6 +7,10 @@ reports the env steps and wall time until a periodic evaluation first met the en
 threshold (-110), the steps and time when the run stopped, and the greedy mean return of
 the saved model over 1,000 starts from seeds that neither training nor any evaluation used.
 Extra NAME=value arguments are passed to main.py, so the same script measures any variant.
+
+Before each seed and after the last, it times the raw env (random actions, no learning), so
+every time can be read as a cost in raw env steps (seconds x raw steps/s) and compared across
+machines.
 """
 import os
 import statistics
@@ -15,6 +19,7 @@ import tempfile
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 import main  # noqa: E402
+from throughput import worker_raw  # noqa: E402
 
 HELDOUT_SEED = 3_000_000   # neither training (SEED * 1000 + i) nor VALIDATION_SEED / TEST_SEED
 HELDOUT_EPISODES = 1000
@@ -53,9 +58,19 @@ def int_list_arg(argv, name, default):
     return values, rest
 
 
+def raw_steps_per_second(steps=200_000):
+    run = worker_raw(steps)
+    return run['steps'] / run['seconds']
+
+
 def main_benchmark(argv):
     seeds, extra = int_list_arg(argv, 'SEEDS', [0, 1, 2, 3, 4])
-    rows = [solve_one(seed, extra) for seed in seeds]
+    rows, raw_rates = [], []
+    for seed in seeds:
+        raw_rates.append(raw_steps_per_second())
+        rows.append(solve_one(seed, extra))
+    raw_rates.append(raw_steps_per_second())
+    raw = statistics.median(raw_rates)
     print("\nseed | steps to first eval >= -110 | seconds | steps at stop | seconds | held-out mean (1000) | success")
     for r in rows:
         first_steps = f"{r['first_steps']:,}" if r['first_steps'] else 'never'
@@ -68,6 +83,10 @@ def main_benchmark(argv):
     print(f"held-out greedy mean return: {describe([r['heldout_mean'] for r in rows], lambda v: f'{v:.2f}')}")
     solved = sum(r['heldout_mean'] >= -110 for r in rows)
     print(f"seeds whose held-out mean >= -110: {solved} of {len(rows)}")
+    print(f"raw env, random actions: median {raw:,.0f} steps/s "
+          f"(range {min(raw_rates):,.0f} .. {max(raw_rates):,.0f}, {len(raw_rates)} runs of 200,000 steps)")
+    cost = statistics.median(r['seconds'] for r in rows) * raw
+    print(f"median seconds of training x raw steps/s = {cost / 1e6:.1f}M raw env steps")
 
 
 if __name__ == '__main__':

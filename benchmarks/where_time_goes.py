@@ -36,7 +36,7 @@ class NothingRecorded(main.EpisodeRecorder):
 class RandomActionsNothingRecorded(RandomActions):
     def start_envs(self):
         super().start_envs()
-        self.recorders = [NothingRecorded() for _ in self.envs]
+        self.recorders = [NothingRecorded(self.updates) for _ in self.envs]
 
 
 def collector_costs(rounds, steps, flags):
@@ -51,11 +51,11 @@ def collector_costs(rounds, steps, flags):
     for _ in range(rounds):
         for name, trainer in trainers.items():
             start = time.perf_counter()
-            trainer.collect_episodes(10 ** 9, trainer.env_steps + steps)
+            trainer.collect_episodes(10 ** 9, max_env_steps=trainer.env_steps + steps)
             times[name].append((time.perf_counter() - start) / steps * 1e6)
             if isinstance(trainer, RandomActionsNothingRecorded):
                 # collect_episodes gives an env whose episode ended a real recorder
-                trainer.recorders = [NothingRecorded() for _ in trainer.envs]
+                trainer.recorders = [NothingRecorded(trainer.updates) for _ in trainer.envs]
     return {name: statistics.median(t) for name, t in times.items()}
 
 
@@ -63,7 +63,8 @@ def update_cost(threads, repeats=3):
     trainer = main.build_trainer(main.parse_flags([]), torch.device('cpu'))
     rng = np.random.default_rng(0)
     episodes = [main.Episode(rng.uniform(-1, 0.5, (5000, 2)).astype(np.float32),
-                             rng.integers(0, 3, 5000), -np.ones(5000, np.float32), False)
+                             rng.integers(0, 3, 5000), -np.ones(5000, np.float32), False,
+                             final_observation=np.zeros(2, np.float32), first_update=0)
                 for _ in range(32)]
     seconds = []
     with main.torch_threads(threads):      # as REINFORCE.train runs an update

@@ -10,7 +10,7 @@ os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')
 
 # Small budgets for end-to-end runs: short training episodes, few evaluation episodes.
 TINY = ['TRAIN_TIME_LIMIT=300', 'NUM_ENVS=4', 'EPISODES_PER_UPDATE=4', 'TRAINING_EPISODES=16',
-        'EVAL_EPISODES=3', 'EVAL_INTERVAL=2000', 'STOP_RETURN=None']
+        'EVAL_EPISODES=3', 'CONFIRM_EPISODES=5', 'EVAL_INTERVAL=2000', 'STOP_RETURN=None']
 
 
 def run_main(args, cwd):

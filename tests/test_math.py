@@ -202,3 +202,20 @@ def test_sampled_actions_stay_in_range_when_probabilities_sum_short_of_one():
     trainer.policy_network = FixedPolicy([[0.0, 0.0, 0.99]])
     actions = trainer.sample_actions(np.zeros((10_000, 2), dtype=np.float32))
     assert set(actions.tolist()) == {2}
+
+
+@pytest.mark.parametrize('guard', [True, False])
+def test_a_batch_without_a_success_trains_only_the_entropy(tiny, monkeypatch, guard):
+    seen = []
+    loss = main.reinforce_loss
+
+    def spy(policy_network, observations, actions, advantages, entropy_coef):
+        seen.append(advantages.clone())
+        return loss(policy_network, observations, actions, advantages, entropy_coef)
+    monkeypatch.setattr(main, 'reinforce_loss', spy)
+    trainer = main.build_trainer(main.parse_flags([*tiny, f'SUCCESS_GUARD={guard}']), torch.device('cpu'))
+    rng = np.random.default_rng(0)
+    trainer.update_policy([episode(50, False, rng), episode(70, False, rng)])
+    assert torch.equal(seen[-1], torch.zeros(120)) == guard
+    trainer.update_policy([episode(50, False, rng), episode(70, True, rng)])
+    assert seen[-1].abs().sum() > 0          # one success: the advantages are used

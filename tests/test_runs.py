@@ -57,10 +57,23 @@ def test_collector_counts_steps_and_respects_the_time_limit(tiny):
         assert set(np.unique(e.actions)) <= {0, 1, 2}
 
 
+def test_an_update_waits_for_its_episodes_or_for_update_steps(tiny):
+    trainer = tiny_trainer(tiny)
+    trainer.policy_network = PushWithVelocity()     # episodes of different lengths, all < 300
+    trainer.observations = None
+    assert len(trainer.collect_episodes(4)) >= 4
+    # the first episode to finish holds > 1 step: the batch is full with it (and any that
+    # finished on the same step)
+    batch = trainer.collect_episodes(4, max_steps=1)
+    assert 1 <= len(batch) < 4
+    lengths = [len(e.rewards) for e in trainer.collect_episodes(100, max_steps=500)]
+    assert sum(lengths) >= 500 and sum(lengths[:-len(trainer.envs)]) < 500 and len(lengths) < 100
+
+
 def test_collector_keeps_the_state_after_the_last_step(tiny):
     trainer = tiny_trainer(tiny)
-    episodes = trainer.collect_episodes(3, min_steps=2000)
-    assert len(episodes) >= 3 and sum(len(e.rewards) for e in episodes) >= 2000
+    episodes = trainer.collect_episodes(3)
+    assert len(episodes) >= 3
     env = main.gym.make('MountainCar-v0').unwrapped
     env.reset(seed=0)
     for e in episodes:
@@ -193,7 +206,7 @@ def test_stop_return_is_confirmed_on_fresh_seeds(tiny):
     # any evaluation reaches -1000: the run stops at the first one, after a confirmation
     trainer = tiny_trainer(tiny, 'STOP_RETURN=-1000', 'TRAINING_EPISODES=1000')
     assert len(trainer.history) == 1 and trainer.episode < 1000
-    assert trainer.validation_episodes == 2 * 3
+    assert trainer.validation_episodes == 3 + 5      # EVAL_EPISODES, then CONFIRM_EPISODES
     # nothing reaches 0: the run goes on to its budget, each evaluation on fresh seeds
     trainer = tiny_trainer(tiny, 'STOP_RETURN=0', 'TRAINING_EPISODES=12', 'EVAL_INTERVAL=300')
     seeds = [r['first_seed'] for r in trainer.history]
