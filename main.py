@@ -14,6 +14,7 @@ and README.md lists them all.
 
 import array
 import contextlib
+import copy
 import os
 import pickle
 import random
@@ -78,6 +79,7 @@ VALUE_LEARNING_RATE = 3e-3    # Adam learning rate of the value network
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
 NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0, std 1
 ENTROPY_COEF = 0.01           # weight of the entropy bonus that keeps the policy exploring
+POLICY_AVERAGE = 0.05         # evaluate and save avg <- avg + this * (theta - avg); 1: theta itself
 SUCCESS_GUARD = True          # True: a batch where no episode reached the goal trains only H(pi)
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
 HIDDEN_DIM = 128              # units in each hidden layer (the article: 128)
@@ -267,6 +269,10 @@ class REINFORCE:
     def __init__(self, envs, policy_network, value_network, config, device):
         self.envs = envs
         self.policy_network = policy_network
+        # The policy that evaluations score and the checkpoint saves: a running average of the
+        # trained weights (Polyak averaging). Each noisy update moves the greedy policy; late in
+        # training its evaluations swung from -104 to below -110 from one to the next.
+        self.average_policy = copy.deepcopy(policy_network)
         self.value_network = value_network
         self.config = config
         self.device = device
@@ -370,12 +376,18 @@ class REINFORCE:
             (policy_loss * weight).backward()
             entropy += chunk_entropy.item() * weight
         self.optimizer.step()
+        self.update_average_policy()
         if self.config['BASELINE']:
             self.value_optimizer.step()
         # The lag: how many updates older than this one the policy was that began each episode.
         lag = np.mean([self.updates - e.first_update for e in episodes])
         self.updates += 1
         return {'entropy': entropy, 'lag': lag}
+
+    @torch.no_grad()
+    def update_average_policy(self):
+        for average, theta in zip(self.average_policy.parameters(), self.policy_network.parameters()):
+            average.lerp_(theta, self.config['POLICY_AVERAGE'])   # avg <- avg + w * (theta - avg)
 
     @torch.no_grad()
     def final_values(self, episodes):
@@ -479,7 +491,7 @@ class REINFORCE:
         self.validation_episodes += n_episodes
         if not self.config['EVAL_GIVE_UP']:
             pass_mark = None
-        return evaluate_policy(self.policy_network, self.config['ENV_ID'], n_episodes,
+        return evaluate_policy(self.average_policy, self.config['ENV_ID'], n_episodes,
                                first_seed, self.device, pass_mark)
 
     def reached_stop_return(self, result, quiet):
@@ -499,7 +511,8 @@ class REINFORCE:
 
     def checkpoint(self):
         return {
-            'model': self.policy_network.state_dict(),
+            'model': self.average_policy.state_dict(),
+            'training_model': self.policy_network.state_dict(),
             'value_model': self.value_network.state_dict(),
             'optimizer': self.optimizer.state_dict(),
             'value_optimizer': self.value_optimizer.state_dict(),
@@ -520,7 +533,8 @@ class REINFORCE:
         if checkpoint['network']['hidden_dim'] != self.config['HIDDEN_DIM']:
             raise UsageError(f"RESUME: {path} has HIDDEN_DIM={checkpoint['network']['hidden_dim']}; "
                              f"run with that HIDDEN_DIM or start afresh with RESUME=False")
-        self.policy_network.load_state_dict(checkpoint['model'])
+        self.policy_network.load_state_dict(checkpoint['training_model'])
+        self.average_policy.load_state_dict(checkpoint['model'])
         self.value_network.load_state_dict(checkpoint['value_model'])
         self.optimizer.load_state_dict(checkpoint['optimizer'])
         self.value_optimizer.load_state_dict(checkpoint['value_optimizer'])
@@ -753,6 +767,7 @@ def check_config(config):
             f"RENDER_MODE={config['RENDER_MODE']}: use None or 'human'")
     require(config['DEVICE'] in DEVICES, f"DEVICE={config['DEVICE']}: use one of {', '.join(DEVICES)}")
     require(0 < config['GAMMA'] <= 1, f"GAMMA={config['GAMMA']}: must be in (0, 1]")
+    require(0 < config['POLICY_AVERAGE'] <= 1, f"POLICY_AVERAGE={config['POLICY_AVERAGE']}: must be in (0, 1]")
     for name in ('LEARNING_RATE', 'VALUE_LEARNING_RATE', 'RETURN_SCALE'):
         require(config[name] > 0, f"{name}={config[name]}: must be > 0")
     for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'EVAL_EPISODES', 'CONFIRM_EPISODES',
@@ -986,7 +1001,7 @@ def run(config):
         close_envs(trainer.envs)
         if config['SAVE_MODEL']:
             print(f"Saved model to {config['MODEL_PATH']}")
-        policy = trainer.policy_network.eval()
+        policy = trainer.average_policy.eval()
     else:
         policy = load_policy(config['MODEL_PATH']).to(device)
         print(f"Loaded model from {config['MODEL_PATH']}")
