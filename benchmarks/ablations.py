@@ -14,25 +14,30 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from time_to_solve import int_list_arg, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
+BEFORE_ISSUE_7 = ['NUM_ENVS=32', 'EPISODES_PER_UPDATE=32', 'UPDATE_STEPS=None', 'GAMMA=0.999',
+                  'BOOTSTRAP_CUT=False', 'SUCCESS_GUARD=False', 'POLICY_AVERAGE=1',
+                  'CONFIRM_EPISODES=100', 'EVAL_GIVE_UP=False']
 VARIANTS = [
     ('defaults', []),
-    ('no baseline', ['BASELINE=False']),
+    ('no baseline (so no bootstrap at a cut either)', ['BASELINE=False']),
     ('baseline on unscaled returns', ['RETURN_SCALE=1']),
     ('no advantage normalisation', ['NORMALIZE_ADVANTAGES=False']),
     ('no entropy bonus', ['ENTROPY_COEF=0']),
     ('no observation scaling', ['SCALE_OBS=False']),
     ("the article's gamma", ['GAMMA=0.99']),
-    ('gamma 0.999 (the default before issue 7)', ['GAMMA=0.999']),
+    ('gamma 0.999', ['GAMMA=0.999']),
     ("a cut episode's return ends with 0, not V(s_T)", ['BOOTSTRAP_CUT=False']),
-    ('32 episodes per update, however long (before issue 7)', ['UPDATE_STEPS=None']),
-    ('both of the above, gamma 0.999 (the defaults before issue 7)',
-     ['BOOTSTRAP_CUT=False', 'UPDATE_STEPS=None', 'GAMMA=0.999']),
+    ('16 episodes per update, however many steps', ['UPDATE_STEPS=None']),
+    ('batches without a success update pi too', ['SUCCESS_GUARD=False']),
+    ('the trained weights evaluated and saved, not their average', ['POLICY_AVERAGE=1']),
+    ('confirmation on 100 episodes, not 500', ['CONFIRM_EPISODES=100']),
     ('evaluations never given up (same learning, more time)', ['EVAL_GIVE_UP=False']),
     ('training time limit 200 (the standard env)', ['TRAIN_TIME_LIMIT=200']),
     ('no training time limit (the article)', ['TRAIN_TIME_LIMIT=None']),
     ('one episode per update, one env (the article)', ['EPISODES_PER_UPDATE=1', 'NUM_ENVS=1']),
-    ('16 envs instead of 32', ['NUM_ENVS=16']),
-    ('8 envs instead of 32', ['NUM_ENVS=8']),
+    ('32 envs, 32 episodes or 16,384 steps per update',
+     ['NUM_ENVS=32', 'EPISODES_PER_UPDATE=32', 'UPDATE_STEPS=16384']),
+    ('the defaults before issue 7', BEFORE_ISSUE_7),
 ]
 
 
