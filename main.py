@@ -71,7 +71,7 @@ EVAL_GIVE_UP = True           # True: an evaluation ends once it can no longer p
 # What makes REINFORCE work on MountainCar (each is measured in README.md)
 TRAIN_TIME_LIMIT = 5000       # steps before a training episode is cut off; None: never (article)
 BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of the cut; False: 0
-NUM_ENVS = 16                 # environments stepped side by side, one batched forward pass
+NUM_ENVS = 32                 # environments stepped side by side, one batched forward pass
 EPISODES_PER_UPDATE = 16      # update once this many episodes have finished (the article: 1) ...
 UPDATE_STEPS = 8192           # ... or once the finished ones hold this many steps; None: no cap
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
