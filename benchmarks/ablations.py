@@ -31,6 +31,7 @@ VARIANTS = [
     ('batches without a success update pi too', ['SUCCESS_GUARD=False']),
     ('the trained weights evaluated and saved, not their average', ['POLICY_AVERAGE=1']),
     ('confirmation on 100 episodes, not 500', ['CONFIRM_EPISODES=100']),
+    ('a stricter stop', ['STOP_RETURN=-104']),
     ('evaluations never given up (same learning, more time)', ['EVAL_GIVE_UP=False']),
     ('training time limit 200 (the standard env)', ['TRAIN_TIME_LIMIT=200']),
     ('no training time limit (the article)', ['TRAIN_TIME_LIMIT=None']),
