@@ -219,3 +219,20 @@ def test_a_batch_without_a_success_trains_only_the_entropy(tiny, monkeypatch, gu
     assert torch.equal(seen[-1], torch.zeros(120)) == guard
     trainer.update_policy([episode(50, False, rng), episode(70, True, rng)])
     assert seen[-1].abs().sum() > 0          # one success: the advantages are used
+
+
+@pytest.mark.parametrize('w', [0.25, 1.0])
+def test_the_evaluated_policy_is_a_running_average_of_the_trained_one(tiny, w):
+    trainer = main.build_trainer(main.parse_flags([*tiny, f'POLICY_AVERAGE={w}']), torch.device('cpu'))
+    rng = np.random.default_rng(0)
+
+    def flat(net):
+        return torch.cat([p.detach().flatten() for p in net.parameters()]).clone()
+    assert torch.equal(flat(trainer.average_policy), flat(trainer.policy_network))
+    for _ in range(3):
+        before = flat(trainer.average_policy)
+        trainer.update_policy([episode(40, True, rng), episode(60, False, rng)])
+        theta = flat(trainer.policy_network)
+        # avg <- avg + w * (theta - avg)
+        torch.testing.assert_close(flat(trainer.average_policy), before + w * (theta - before))
+    assert not torch.equal(theta, before)

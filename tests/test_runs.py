@@ -128,6 +128,8 @@ def test_resume_loads_weights_and_optimizer(tiny, tmp_path):
     fresh = main.build_trainer(main.parse_flags([*tiny, 'SEED=9']), torch.device('cpu'))
     fresh.load_checkpoint(path)
     assert torch.equal(params_of(fresh.policy_network), params_of(trainer.policy_network))
+    assert torch.equal(params_of(fresh.average_policy), params_of(trainer.average_policy))
+    assert not torch.equal(params_of(trainer.average_policy), params_of(trainer.policy_network))
     assert torch.equal(params_of(fresh.value_network), params_of(trainer.value_network))
     assert fresh.optimizer.state_dict()['state'][0]['step'] == trainer.optimizer.state_dict()['state'][0]['step']
     assert (fresh.episode, fresh.env_steps, fresh.updates) == (trainer.episode, trainer.env_steps, trainer.updates)
