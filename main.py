@@ -262,7 +262,8 @@ def chunks(n, device):
 class REINFORCE:
     """4.3: Monte-Carlo policy gradient (Williams, 1992), with a learned baseline.
 
-    Each update uses EPISODES_PER_UPDATE finished episodes:
+    Each update uses the episodes finished since the last one: EPISODES_PER_UPDATE of them, or
+    fewer once they hold UPDATE_STEPS steps (early episodes last thousands of steps):
         grad J(theta) ~ mean over steps of  grad log pi(a_t|s_t) * (G_t - b(s_t))
     """
 
@@ -361,8 +362,8 @@ class REINFORCE:
         advantages = self.compute_advantages(returns, baseline)
         if self.config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
             # Every episode was cut before the goal: the returns differ only by noise, which
-            # standardising would blow up to full-size steps that push pi anywhere (with 16 envs
-            # it drifted off uniform and never reached the goal again). The entropy bonus alone
+            # standardising would blow up to full-size steps that push pi anywhere (a run drifted
+            # off uniform that way and never reached the goal again). The entropy bonus alone
             # pulls pi back toward uniform, whose random walk does reach the goal.
             advantages = torch.zeros_like(advantages)
         # The article kept the autograd graph of every step of an episode alive until its end.
@@ -394,7 +395,7 @@ class REINFORCE:
         """G_T of every episode: 0 where it reached the goal (nothing more to earn), and where
         the training time limit cut it, V(s_T), the return expected from the state it was cut
         in. A time limit is not the end of the task: counting the missing tail as 0 made the
-        last ~1,000 steps before every cut look nearly free (G ~ -100 instead of ~ -1,000)."""
+        last few hundred steps before every cut look nearly free, and early on most are cut."""
         values = [0.0] * len(episodes)
         cut = [i for i, e in enumerate(episodes) if not e.terminated]
         if self.config['BOOTSTRAP_CUT'] and self.config['BASELINE'] and cut:
@@ -992,7 +993,8 @@ def run(config):
                   f"{trainer.env_steps:,} steps")
         print(f"Training on {config['NUM_ENVS']} x {config['ENV_ID']} "
               f"(training time limit {config['TRAIN_TIME_LIMIT']} steps), "
-              f"{config['EPISODES_PER_UPDATE']} episodes per update")
+              f"an update per {config['EPISODES_PER_UPDATE']} episodes"
+              + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
         started = time.perf_counter()
         summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
                                            config['MAX_TRAIN_SECONDS'], save_model=config['SAVE_MODEL'])
