@@ -504,8 +504,10 @@ class REINFORCE:
         confirmation = self.validate(self.config['CONFIRM_EPISODES'], pass_mark=stop)
         if not quiet:
             verdict = 'Stopping' if confirmation['mean'] >= stop else 'Not confirmed, going on'
+            found = (f"{confirmation['mean']:.1f}" if confirmation['complete']
+                     else f"below {confirmation['mean']:.1f}, given up")
             print(f"{verdict}: evaluation {result['mean']:.1f} reached STOP_RETURN ({stop:g}); "
-                  f"on fresh seeds {confirmation['mean']:.1f}")
+                  f"on {self.config['CONFIRM_EPISODES']} fresh seeds {found}")
         return confirmation['mean'] >= stop
 
     # --- checkpoints ---------------------------------------------------------------------
