@@ -7,7 +7,7 @@ Run:   python main.py                      (train, evaluate, save model/model.pt
        python main.py FINETUNE=True        (tune lr and gamma with Optuna, then train with them)
 
 With the default flags a laptop CPU teaches the car to cross the mountain by the Gym criterion
-(a greedy mean return >= -110 on the standard 200-step env) in a few minutes. The file follows
+(a greedy mean return >= -110 on the standard 200-step env) in about a minute. The file follows
 the article's sections in order; every place where it departs from the article's code says why,
 and README.md lists them all.
 """
