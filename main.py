@@ -322,8 +322,8 @@ class REINFORCE:
         Each env starts a new episode as soon as its last one ends, so no env waits for the
         slowest (early episodes are long-tailed: a random walk takes 45k steps on average).
         Episodes still running when the batch is full carry on into the next batch; their
-        first steps were sampled by a policy one or more updates older, a small departure from
-        strict on-policy sampling that we accept to keep every env busy.
+        first steps were sampled by a policy one or more updates older (the progress line's
+        lag), a departure from strict on-policy sampling that we accept to keep every env busy.
         """
         if self.observations is None:
             self.start_envs()
