@@ -434,6 +434,10 @@ class REINFORCE:
         start = time.perf_counter()
         next_eval = self.env_steps + config['EVAL_INTERVAL']
         threshold = reward_threshold(config['ENV_ID'])
+        # An evaluation may give up below the lower of the two marks, so that the log still
+        # shows when the env's threshold was first reached.
+        stop = config['STOP_RETURN']
+        pass_mark = threshold if stop is None else min(threshold, stop)
         recent = []                 # episodes finished since the last printed line
         stats = {'entropy': float('nan'), 'lag': float('nan')}
         last_line = (start, self.env_steps)
@@ -454,9 +458,7 @@ class REINFORCE:
                 if self.env_steps < next_eval and not out_of_budget:
                     continue
                 next_eval = self.env_steps + config['EVAL_INTERVAL']
-                # the lower of the two marks, so the log still shows when -110 was first reached
-                stop = config['STOP_RETURN']
-                result = self.validate(pass_mark=threshold if stop is None else min(threshold, stop))
+                result = self.validate(pass_mark=pass_mark)
                 record = {'episode': self.episode, 'env_steps': self.env_steps,
                           'seconds': seconds, 'updates': self.updates, **result}
                 self.history.append(record)
@@ -770,7 +772,8 @@ def check_config(config):
             f"RENDER_MODE={config['RENDER_MODE']}: use None or 'human'")
     require(config['DEVICE'] in DEVICES, f"DEVICE={config['DEVICE']}: use one of {', '.join(DEVICES)}")
     require(0 < config['GAMMA'] <= 1, f"GAMMA={config['GAMMA']}: must be in (0, 1]")
-    require(0 < config['POLICY_AVERAGE'] <= 1, f"POLICY_AVERAGE={config['POLICY_AVERAGE']}: must be in (0, 1]")
+    require(0 < config['POLICY_AVERAGE'] <= 1,
+            f"POLICY_AVERAGE={config['POLICY_AVERAGE']}: must be in (0, 1]")
     for name in ('LEARNING_RATE', 'VALUE_LEARNING_RATE', 'RETURN_SCALE'):
         require(config[name] > 0, f"{name}={config[name]}: must be > 0")
     for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'EVAL_EPISODES', 'CONFIRM_EPISODES',
