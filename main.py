@@ -15,6 +15,7 @@ and README.md lists them all.
 import array
 import contextlib
 import copy
+import json
 import os
 import pickle
 import random
@@ -23,14 +24,17 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
 import optuna
+import optuna.storages.journal
 import torch
 import torch.nn as nn
 import torch.optim as optim
+from optuna.trial import TrialState
 
 # ==========================================================================================
 # 4.1 Setting up the environment and hyperparameters: the flags
@@ -39,12 +43,12 @@ import torch.optim as optim
 
 # The article's flags
 TRAIN = True                  # True: train a policy; False: load MODEL_PATH and evaluate it
-FINETUNE = False              # True: tune lr and gamma with Optuna (4.4) first, save PARAMS_PATH
+FINETUNE = False              # True: run (or join) the Optuna study (4.4) first, save PARAMS_PATH
 SAVE_MODEL = True             # True: write the checkpoint to MODEL_PATH during and after training
 SAVE_VIDEO = True             # True: record one greedy episode of the trained car to VIDEO_PATH
 RENDER_MODE = None            # None: no window; 'human': show greedy episodes in a window
 TRAINING_EPISODES = 100_000   # most training episodes in a run (the run usually stops sooner)
-FINETUNE_TRIALS = 20          # Optuna trials when FINETUNE=True
+FINETUNE_TRIALS = 20          # trials of the study, counted across all its workers
 GAMMA = 0.995                 # discount factor gamma in G_t = r_t + gamma * G_{t+1}
 LEARNING_RATE = 1e-3          # Adam learning rate of the policy network
 
@@ -56,7 +60,7 @@ ENV_ID = 'MountainCar-v0'     # the Gymnasium environment
 MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=False and RESUME
 PARAMS_PATH = 'params.pkl'    # tuned hyperparameters: written by FINETUNE, read by LOAD_PARAMS
 VIDEO_PATH = 'model/video.mp4'  # where SAVE_VIDEO writes the mp4
-LOAD_PARAMS = False           # True: train with lr and gamma from PARAMS_PATH, not the flags
+LOAD_PARAMS = False           # True: train with the tuned flags in PARAMS_PATH
 RESUME = False                # True: continue training from the checkpoint at MODEL_PATH
 EVAL_EPISODES = 100           # greedy episodes in each evaluation, on seeds never trained on
 
@@ -83,7 +87,14 @@ POLICY_AVERAGE = 0.05         # evaluate and save avg <- avg + this * (theta - a
 SUCCESS_GUARD = True          # True: a batch where no episode reached the goal trains only H(pi)
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
 HIDDEN_DIM = 128              # units in each hidden layer (the article: 128)
-FINETUNE_STEPS = 4_000_000    # most env steps of training in each Optuna trial
+
+# The Optuna study (FINETUNE=True)
+STORAGE = 'model/study.log'   # a path ending in .log: a journal file; or postgresql://user:pw@host/db
+STUDY_NAME = 'reinforce'      # the study's name in STORAGE (a rerun continues it)
+FINETUNE_STEPS = 1_500_000    # env steps of training for each seed of a trial (all of them run)
+FINETUNE_SEEDS = 2            # training seeds per trial; its score is the mean over them
+FINETUNE_SEED = 100           # the trials' first training seed (apart from the SEED=0..4 we compare on)
+HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker: run it again
 
 # Seeds of the evaluation episodes: far from the training seeds (SEED * 1000 + env index)
 VALIDATION_SEED = 1_000_000   # periodic evaluations during training and Optuna's objective
@@ -100,6 +111,11 @@ UPDATE_CHUNK = 4096
 
 class UsageError(Exception):
     """Bad input from the user: main() prints it on one line and exits with status 2."""
+
+
+class TrainingDiverged(Exception):
+    """A loss or a weight became NaN or inf: main() prints it on one line and exits with status 3;
+    an Optuna trial that raises it is marked FAIL and the study goes on."""
 
 
 # ==========================================================================================
@@ -299,7 +315,7 @@ class REINFORCE:
             [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(self.envs)])
         self.recorders = [EpisodeRecorder(self.updates) for _ in self.envs]
 
-    @torch.no_grad()
+    @torch.inference_mode()   # no autograd bookkeeping: cheaper than no_grad on a batch of a few
     def sample_actions(self, observations):
         """a_t ~ pi(.|s_t) for every env at once: one forward pass for all of them."""
         states = torch.from_numpy(observations).to(self.device)
@@ -369,21 +385,37 @@ class REINFORCE:
         # The article kept the autograd graph of every step of an episode alive until its end.
         # We recompute log pi(a_t|s_t) here in chunks: memory no longer grows with episode length,
         # and the gradients add up to those of the whole batch.
-        entropy = 0.0
+        entropy, loss = 0.0, 0.0
         for chunk, weight in chunks(len(returns), self.device):
             policy_loss, chunk_entropy = reinforce_loss(self.policy_network, observations[chunk],
                                                         actions[chunk], advantages[chunk],
                                                         self.config['ENTROPY_COEF'])
             (policy_loss * weight).backward()
             entropy += chunk_entropy.item() * weight
+            loss += policy_loss.item() * weight
+        self.check_finite('policy loss', loss)
         self.optimizer.step()
+        self.check_finite('policy weights', self.policy_network)
         self.update_average_policy()
         if self.config['BASELINE']:
             self.value_optimizer.step()
+            self.check_finite('value weights', self.value_network)
         # The lag: how many updates older than this one the policy was that began each episode.
         lag = np.mean([self.updates - e.first_update for e in episodes])
         self.updates += 1
         return {'entropy': entropy, 'lag': lag}
+
+    def check_finite(self, what, value):
+        """Stops the run before NaN or inf weights can reach an evaluation or the checkpoint."""
+        if isinstance(value, nn.Module):
+            finite = all(torch.isfinite(p).all() for p in value.parameters())
+        else:
+            finite = np.isfinite(value)
+        if not finite:
+            raise TrainingDiverged(
+                f"training diverged at env step {self.env_steps:,} (update {self.updates + 1}): "
+                f"the {what} became NaN or inf; a lower LEARNING_RATE or VALUE_LEARNING_RATE "
+                f"usually cures it (MODEL_PATH keeps the last good checkpoint)")
 
     @torch.no_grad()
     def update_average_policy(self):
@@ -413,6 +445,7 @@ class REINFORCE:
             for chunk, weight in chunks(len(returns), self.device):
                 value = self.value_network(observations[chunk])
                 value_loss = ((value - returns[chunk] / self.config['RETURN_SCALE']) ** 2).mean()
+                self.check_finite('value loss', value_loss.item())
                 (value_loss * weight).backward()
                 baseline[chunk] = value.detach() * self.config['RETURN_SCALE']
         return baseline
@@ -428,11 +461,15 @@ class REINFORCE:
 
     # --- the training loop ---------------------------------------------------------------
 
-    def train(self, max_episodes, max_env_steps, max_seconds, save_model=True, quiet=False):
-        """Collect, update, evaluate, checkpoint; stop at a budget or once STOP_RETURN is met."""
+    def train(self, max_episodes, max_env_steps, max_seconds, save_model=True, quiet=False,
+              on_evaluation=None):
+        """Collect, update, evaluate, checkpoint; stop at a budget or once STOP_RETURN is met.
+
+        on_evaluation(record), if given, is called after every evaluation (the Optuna trial
+        reports to its pruner there)."""
         config = self.config
         start = time.perf_counter()
-        next_eval = self.env_steps + config['EVAL_INTERVAL']
+        next_eval = self.next_evaluation_step()
         threshold = reward_threshold(config['ENV_ID'])
         # An evaluation may give up below the lower of the two marks, so that the log still
         # shows when the env's threshold was first reached.
@@ -457,11 +494,13 @@ class REINFORCE:
                                  or seconds >= max_seconds)
                 if self.env_steps < next_eval and not out_of_budget:
                     continue
-                next_eval = self.env_steps + config['EVAL_INTERVAL']
+                next_eval = self.next_evaluation_step()
                 result = self.validate(pass_mark=pass_mark)
                 record = {'episode': self.episode, 'env_steps': self.env_steps,
                           'seconds': seconds, 'updates': self.updates, **result}
                 self.history.append(record)
+                if on_evaluation is not None:
+                    on_evaluation(record)
                 if not quiet:
                     rate = (self.env_steps - last_line[1]) / (time.perf_counter() - last_line[0])
                     print(progress_line(record, recent, rate, stats), flush=True)
@@ -485,6 +524,11 @@ class REINFORCE:
                 print(f"\nInterrupted: saved the checkpoint to {config['MODEL_PATH']}")
             raise
         return self.history
+
+    def next_evaluation_step(self):
+        """The next multiple of EVAL_INTERVAL: runs with other batch sizes evaluate at the same
+        points (the first update after each), which is where an Optuna pruner compares them."""
+        return (self.env_steps // self.config['EVAL_INTERVAL'] + 1) * self.config['EVAL_INTERVAL']
 
     def validate(self, n_episodes=None, pass_mark=None):
         """A greedy evaluation on the next n_episodes (EVAL_EPISODES) validation seeds: fresh
@@ -564,7 +608,7 @@ def progress_line(record, episodes, steps_per_second, stats):
 # Evaluation and video: the standard env (200-step limit, its own reward), greedy actions
 # ==========================================================================================
 
-@torch.no_grad()
+@torch.inference_mode()
 def greedy_actions(policy_network, observations, device):
     states = torch.as_tensor(observations, dtype=torch.float32, device=device)
     return policy_network(states).argmax(dim=-1).cpu().numpy()
@@ -654,60 +698,299 @@ def show_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'):
 # ==========================================================================================
 
 class Optimizer:
-    """4.4: an Optuna study over the learning rate and gamma.
+    """4.4: an Optuna study of the flags that matter most, shared by any number of workers.
 
     The article reused one network for every trial, so each trial started where the last one
-    stopped; here every trial trains a fresh network from the same seed. Its objective is the
-    greedy mean return of a separate evaluation, not the training return.
+    stopped, and ran its trials in one process with in-memory storage, lost if the process died.
+    Here every trial trains fresh networks, and the study lives in STORAGE: a rerun continues it,
+    and every `python main.py FINETUNE=True` started on the same STORAGE is one more worker.
+
+    A trial's score is what we want of the tuned agent: its greedy mean return on validation
+    seeds after FINETUNE_STEPS env steps of training, averaged over FINETUNE_SEEDS training seeds
+    (one seed's luck is worth a few points). Every trial spends the same budget, so their scores,
+    and their evaluations along the way, compare like with like.
     """
 
-    def __init__(self, config, device, params_path):
+    # The search space: (low, high) for a number drawn on a log scale, or a list of the values to
+    # try. Every default lies inside, so the first trial of a new study can be the defaults.
+    SEARCH_SPACE = {
+        'LEARNING_RATE': (1e-4, 1e-2),         # above 1e-2 the policy diverges
+        'GAMMA': (0.99, 0.999),                # below 0.99 it sees ~100 steps ahead, the task's length
+        'VALUE_LEARNING_RATE': (3e-4, 3e-2),
+        'ENTROPY_COEF': (1e-3, 5e-2),
+        'POLICY_AVERAGE': (0.01, 1.0),
+        'NUM_ENVS': [4, 8, 16, 32],
+        'EPISODES_PER_UPDATE': [1, 2, 4, 8, 16],
+        'UPDATE_STEPS': [1024, 2048, 4096, 8192, 16384],
+        'TRAIN_TIME_LIMIT': [2000, 5000, 10000],
+    }
+    # The pruner stops a trial whose evaluation is below the median of the earlier trials'
+    # evaluations at the same step. Median rather than successive halving: every trial has the
+    # same budget and reports at the same steps, which is what the median rule compares, and it
+    # needs no resource schedule. No pruning before 5 trials have finished (a median of fewer
+    # is noise), nor in the first third of a trial's first seed (early evaluations are all -200).
+    PRUNE_AFTER_TRIALS = 5
+    PRUNE_AFTER_FRACTION = 1 / 3
+
+    def __init__(self, config, device):
         self.config = config
         self.device = device
-        self.params_path = params_path
+        self.started = time.time()
+        self.finished_at_start = 0
+        self.reported = set()       # (trial number, step) of every value handed to the pruner
+
+    def suggest_flags(self, trial):
+        """The tuned flags' values for this trial."""
+        # suggest_float(..., log=True): the article's suggest_loguniform and suggest_uniform are gone.
+        return {name: trial.suggest_categorical(name, space) if isinstance(space, list)
+                else trial.suggest_float(name, *space, log=True)
+                for name, space in self.SEARCH_SPACE.items()}
 
     def objective(self, trial):
-        # suggest_float(..., log=True): the article's log-uniform and uniform calls are deprecated.
-        # The ranges are narrower than the article's (1e-5..1e-1, 0.9..0.999): lr above 1e-2
-        # diverges, and gamma below 0.99 sees only ~100 steps ahead in a task that takes 100+.
-        lr = trial.suggest_float('lr', 1e-4, 1e-2, log=True)
-        gamma = trial.suggest_float('gamma', 0.99, 0.9999)
-        # A trial stops early at STOP_RETURN like any run, so the good ones cost less time.
-        config = {**self.config, 'LEARNING_RATE': lr, 'GAMMA': gamma}
-        trainer = build_trainer(config, self.device)
-        trainer.train(max_episodes=config['TRAINING_EPISODES'], max_env_steps=config['FINETUNE_STEPS'],
-                      max_seconds=config['MAX_TRAIN_SECONDS'], save_model=False, quiet=True)
-        close_envs(trainer.envs)
-        result = trainer.validate()   # on validation seeds the trial has not seen
-        print(f"Trial {trial.number}: lr={lr:.2e} gamma={gamma:.5f} -> greedy mean return "
-              f"{result['mean']:.1f} after {trainer.env_steps:,} steps", flush=True)
-        return result['mean']
+        # The sampler's random draws depend on SEED and the trial's number only: workers started
+        # together draw different flags, and a study with one worker is the same on every rerun.
+        trial.study.sampler = optuna.samplers.TPESampler(seed=self.config['SEED'] * 100_000
+                                                         + trial.number)
+        refuse_past_the_budget(trial, self.config['FINETUNE_TRIALS'])
+        # Every trial spends its whole budget (no STOP_RETURN) and evaluates in full (no
+        # EVAL_GIVE_UP: a given-up evaluation is only a bound, and the pruner compares values).
+        config = {**self.config, **self.suggest_flags(trial), 'STOP_RETURN': None,
+                  'EVAL_GIVE_UP': False}
+        scores = []
+        for k in range(config['FINETUNE_SEEDS']):
+            trainer = build_trainer({**config, 'SEED': config['FINETUNE_SEED'] + k}, self.device)
+            try:
+                trainer.train(config['TRAINING_EPISODES'], config['FINETUNE_STEPS'],
+                              config['MAX_TRAIN_SECONDS'], save_model=False, quiet=True,
+                              on_evaluation=lambda record: self.report(trial, k, record))
+            except TrainingDiverged as e:
+                trial.set_user_attr('failure', str(e))
+                raise
+            finally:
+                close_envs(trainer.envs)
+            # on CONFIRM_EPISODES validation seeds: the same ones for every trial
+            scores.append(trainer.validate(config['CONFIRM_EPISODES'])['mean'])
+        trial.set_user_attr('scores', scores)
+        return float(np.mean(scores))
+
+    def report(self, trial, seed_index, record):
+        """Hands an evaluation to the pruner. The steps of a trial's k-th seed come after those
+        of its earlier seeds; steps are rounded down to the evaluation interval, so that trials
+        with different batch sizes are compared at the same step."""
+        interval = self.config['EVAL_INTERVAL']
+        step = seed_index * self.config['FINETUNE_STEPS'] + record['env_steps'] // interval * interval
+        if (trial.number, step) not in self.reported:    # the last one can share its step
+            trial.report(record['mean'], step)
+            self.reported.add((trial.number, step))
+        trial.set_user_attr('heartbeat', time.time())   # see rerun_lost_trials
+        if trial.should_prune():
+            raise optuna.TrialPruned(f"pruned at step {step:,}")
 
     def optimize(self, n_trials=100, save_params=True):
-        print(f"Optimizing hyperparameters: {n_trials} trials of {self.config['FINETUNE_STEPS']:,} steps")
-        optuna.logging.set_verbosity(optuna.logging.WARNING)   # objective() prints one line a trial
-        sampler = optuna.samplers.TPESampler(seed=self.config['SEED'])
-        study = optuna.create_study(direction='maximize', sampler=sampler)
-        study.optimize(self.objective, n_trials=n_trials)
-        best_params = dict(study.best_params)
-        print(f"Best trial {study.best_trial.number}: {best_params}, "
-              f"greedy mean return {study.best_value:.1f}")
+        """Runs trials until the study holds n_trials (this worker's and every other's), then
+        saves the best flags to PARAMS_PATH and the study's plots, and returns the flags."""
+        config = self.config
+        optuna.logging.set_verbosity(optuna.logging.ERROR)   # print_trial prints one line a trial
+        study = open_study(config)
+        self.finished_at_start = len(finished_trials(study))
+        print(f"Optimizing hyperparameters: study '{config['STUDY_NAME']}' in {config['STORAGE']}, "
+              f"{n_trials} trials of {config['FINETUNE_SEEDS']} x {config['FINETUNE_STEPS']:,} "
+              f"steps; {len(counted_trials(study))} there already", flush=True)
+        while True:
+            rerun_lost_trials(study, config['HEARTBEAT_SECONDS'])
+            if len(counted_trials(study)) >= n_trials:
+                break
+            study.optimize(self.objective, n_trials=1, catch=(TrainingDiverged, StudyFull),
+                           callbacks=[lambda study, trial: self.print_trial(study, trial, n_trials)])
+        running = [t.number for t in study.get_trials(states=(TrialState.RUNNING,))]
+        print(f"The study holds its {n_trials} trials"
+              + (f"; trials {running} are still running in other workers" if running else ""))
+        if not any(t.state == TrialState.COMPLETE for t in study.trials):
+            raise UsageError(f"STORAGE={config['STORAGE']}: no trial of study "
+                             f"'{config['STUDY_NAME']}' completed (all pruned or failed)")
+        best = study.best_trial
+        print(f"Best trial {best.number}: greedy mean return {best.value:.1f}; "
+              + format_flags(best.params))
         if save_params:
-            save_params_file(self.params_path, best_params)
-            print(f"Saved parameters to {self.params_path}")
-        return best_params
+            save_params_file(config['PARAMS_PATH'], best.params)
+            print(f"Saved its flags to {config['PARAMS_PATH']}")
+            for path in save_study_plots(study, config):
+                print(f"Saved {path}")
+        return dict(best.params)
+
+    def print_trial(self, study, trial, n_trials):
+        """One line per trial: its flags, its outcome, the best so far, and the pace."""
+        if trial.user_attrs.get('failure') == StudyFull.reason:
+            return
+        if trial.state == TrialState.COMPLETE:
+            outcome = f"greedy mean return {trial.value:.1f}"
+        elif trial.state == TrialState.PRUNED:
+            outcome = f"pruned at step {max(trial.intermediate_values, default=0):,}"
+        else:
+            outcome = f"FAILED ({trial.user_attrs.get('failure', 'an error')})"
+        finished = len(finished_trials(study))
+        per_minute = (finished - self.finished_at_start) / max(time.time() - self.started, 1) * 60
+        complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
+        best = max(complete, key=lambda t: t.value) if complete else None
+        label = ' (the flags as given)' if trial.user_attrs.get('the flags as given') else ''
+        print(f"Trial {trial.number}{label}: {outcome} | {format_flags(trial.params)}\n"
+              f"  {finished} of {n_trials} trials done"
+              + (f", best {best.value:.1f} (trial {best.number})" if best else "")
+              + (f", {per_minute:.2f} trials/min, about {(n_trials - finished) / per_minute:.0f} min "
+                 f"left" if per_minute > 0 else ""), flush=True)
+
+
+class StudyFull(Exception):
+    """Raised by a trial that started after the study already held FINETUNE_TRIALS trials."""
+    reason = 'started past the budget of trials'
+
+
+def refuse_past_the_budget(trial, n_trials):
+    """Two workers that both see n_trials - 1 trials both start one: the later one stops here,
+    so that the study ends with exactly n_trials (its FAIL does not count, see counted_trials)."""
+    earlier = [t for t in counted_trials(trial.study) if t.number < trial.number]
+    if len(earlier) >= n_trials:
+        trial.set_user_attr('failure', StudyFull.reason)
+        raise StudyFull(StudyFull.reason)
+
+
+def counted_trials(study):
+    """The trials that use up FINETUNE_TRIALS: finished, running or queued, and failed by
+    divergence. A trial that failed otherwise (its worker was killed or interrupted) does not
+    count, nor one started past the budget."""
+    return [t for t in study.trials
+            if t.state != TrialState.FAIL or 'diverged' in t.user_attrs.get('failure', '')]
+
+
+def finished_trials(study):
+    return [t for t in counted_trials(study) if t.state.is_finished()]
+
+
+def rerun_lost_trials(study, heartbeat_seconds):
+    """A worker killed by SIGKILL leaves its trial RUNNING for ever. Each trial records the time
+    of its last evaluation (its heartbeat); one silent for heartbeat_seconds is marked FAIL and
+    queued again with its flags, and the next free worker runs it. (Optuna's own heartbeat exists
+    for database storages only; this one works the same on a journal file and on PostgreSQL.)"""
+    for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        last_heard = trial.user_attrs.get('heartbeat', trial.datetime_start.timestamp())
+        if time.time() - last_heard < heartbeat_seconds:
+            continue
+        try:
+            study.tell(trial.number, state=TrialState.FAIL)
+        except ValueError:
+            continue          # another worker marked it first, and queues it again
+        print(f"Trial {trial.number} was lost (no heartbeat for {heartbeat_seconds:g} s): "
+              f"queued again with its flags", flush=True)
+        study.enqueue_trial(trial.params, user_attrs={'rerun_of': trial.number})
+
+
+def open_study(config):
+    """The study STUDY_NAME in STORAGE, created if new with the flags as given as its first
+    trial (so the study measures the defaults beside what it finds)."""
+    pruner = optuna.pruners.MedianPruner(
+        n_startup_trials=Optimizer.PRUNE_AFTER_TRIALS,
+        n_warmup_steps=int(config['FINETUNE_STEPS'] * Optimizer.PRUNE_AFTER_FRACTION))
+    storage = config['STORAGE']
+    for attempt in range(3):
+        try:
+            backend = make_storage(storage)
+            backend.get_all_studies()      # reads it whole: a garbage file fails here, untouched
+            study = optuna.create_study(study_name=config['STUDY_NAME'], storage=backend,
+                                        direction='maximize', load_if_exists=True, pruner=pruner)
+            trials = study.trials
+            break
+        except Exception as e:    # a storage that is not one is the user's input, not our bug
+            error = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+            # Workers started together on a new database race to create its tables: the
+            # loser's error goes away when it tries again. A journal file fails the same twice.
+            if storage.endswith('.log') or attempt == 2:
+                raise UsageError(f"STORAGE={hide_password(storage)}: cannot open the study "
+                                 f"({error})") from None
+            time.sleep(1)
+    if not trials and in_search_space(config):
+        study.enqueue_trial({name: config[name] for name in Optimizer.SEARCH_SPACE},
+                            user_attrs={'the flags as given': True}, skip_if_exists=True)
+    return study
+
+
+def make_storage(storage):
+    if storage.endswith('.log'):
+        check_journal_file(storage)
+        os.makedirs(os.path.dirname(os.path.abspath(storage)), exist_ok=True)
+        return optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
+    # SQLAlchemy reads postgresql:// as psycopg 3; the driver we install is psycopg2
+    return optuna.storages.RDBStorage(re.sub(r'^postgresql://', 'postgresql+psycopg2://', storage))
+
+
+def check_journal_file(path):
+    """Optuna skips a journal's unreadable last line (a write cut short by a kill), so a file of
+    one line of anything would pass for an empty journal, and the study would write into it."""
+    if not os.path.isfile(path) or os.path.getsize(path) == 0:
+        return
+    with open(path, 'rb') as f:
+        first_line = f.readline()
+    try:
+        is_journal = 'op_code' in json.loads(first_line)
+    except (ValueError, TypeError):
+        is_journal = False
+    if not is_journal:
+        raise ValueError("not an Optuna journal file (its first line is not a journal entry)")
+
+
+def hide_password(url):
+    return re.sub(r'(://[^:/@]*:)[^@]*@', r'\1***@', url)
+
+
+def in_search_space(config):
+    def inside(name, space):
+        value = config[name]
+        return value in space if isinstance(space, list) else space[0] <= value <= space[1]
+    return all(inside(name, space) for name, space in Optimizer.SEARCH_SPACE.items())
+
+
+def format_flags(flags):
+    return ', '.join(f"{name}={value:.3g}" if isinstance(value, float) else f"{name}={value}"
+                     for name, value in flags.items())
+
+
+def save_study_plots(study, config):
+    """The optimisation history and the flags' importances, as PNGs next to the study."""
+    import matplotlib               # imported here: only a study needs it
+    matplotlib.use('Agg')           # no display
+    import matplotlib.pyplot as plt
+    from optuna.visualization import matplotlib as plots
+    storage = config['STORAGE']
+    folder = os.path.dirname(storage) if storage.endswith('.log') else os.path.dirname(config['MODEL_PATH'])
+    paths = []
+    complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
+    for kind, plot in (('history', plots.plot_optimization_history),
+                       ('importances', plots.plot_param_importances)):
+        if kind == 'importances' and len(complete) < 2:
+            continue        # importances need at least two finished trials
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')   # the plots are "experimental"; few trials tie
+            figure = plot(study).figure
+        path = os.path.join(folder, f"{config['STUDY_NAME']}-{kind}.png")
+        figure.set_size_inches(8, 5)
+        atomic_write(path, lambda f: figure.savefig(f, format='png', dpi=100, bbox_inches='tight'))
+        plt.close(figure)
+        paths.append(path)
+    return paths
 
 
 def choose_hyperparameters(config, tuned_params=None):
-    """lr and gamma for the training run: freshly tuned, loaded from PARAMS_PATH, or the flags."""
+    """The config of the training run: the tuned flags of the study just run or of PARAMS_PATH
+    (LOAD_PARAMS=True) in place of the flags' own values, or the flags as they are."""
     if tuned_params is not None:
         params, source = tuned_params, 'the study just run'
     elif config['LOAD_PARAMS']:
-        params, source = load_params(config['PARAMS_PATH']), config['PARAMS_PATH']
+        params, source = load_params(config['PARAMS_PATH'], config), config['PARAMS_PATH']
     else:
-        params, source = {'lr': config['LEARNING_RATE'], 'gamma': config['GAMMA']}, 'the flags'
-    print(f"Training with lr={params['lr']:.3g}, gamma={params['gamma']:.5g} (from {source})")
-    return {**config, 'LEARNING_RATE': float(params['lr']), 'GAMMA': float(params['gamma'])}
+        print(f"Training with lr={config['LEARNING_RATE']:.3g}, gamma={config['GAMMA']:.5g} "
+              f"(from the flags)")
+        return config
+    print(f"Training with the tuned flags from {source}: {format_flags(params)}")
+    return {**config, **params}
 
 
 # ==========================================================================================
@@ -778,7 +1061,7 @@ def check_config(config):
         require(config[name] > 0, f"{name}={config[name]}: must be > 0")
     for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'EVAL_EPISODES', 'CONFIRM_EPISODES',
                  'EVAL_INTERVAL', 'HIDDEN_DIM', 'TRAINING_EPISODES', 'MAX_ENV_STEPS', 'FINETUNE_TRIALS',
-                 'FINETUNE_STEPS'):
+                 'FINETUNE_STEPS', 'FINETUNE_SEEDS'):
         require(config[name] >= 1, f"{name}={config[name]}: must be at least 1")
     require(config['ENTROPY_COEF'] >= 0, f"ENTROPY_COEF={config['ENTROPY_COEF']}: must be >= 0")
     require(config['MAX_TRAIN_SECONDS'] > 0, f"MAX_TRAIN_SECONDS={config['MAX_TRAIN_SECONDS']}: must be > 0")
@@ -787,6 +1070,12 @@ def check_config(config):
     require(config['UPDATE_STEPS'] is None or config['UPDATE_STEPS'] >= 1,
             f"UPDATE_STEPS={config['UPDATE_STEPS']}: must be at least 1, or None")
     require(config['SEED'] >= 0, f"SEED={config['SEED']}: must be >= 0")
+    require(config['FINETUNE_SEED'] >= 0, f"FINETUNE_SEED={config['FINETUNE_SEED']}: must be >= 0")
+    require(config['HEARTBEAT_SECONDS'] > 0,
+            f"HEARTBEAT_SECONDS={config['HEARTBEAT_SECONDS']}: must be > 0")
+    require(config['STORAGE'].endswith('.log') or '://' in config['STORAGE'],
+            f"STORAGE={hide_password(config['STORAGE'])}: use a path ending in .log (a journal file) "
+            "or a database URL such as postgresql://user:password@host/db")
     try:
         spec = gym.spec(config['ENV_ID'])
     except gym.error.Error:
@@ -946,8 +1235,9 @@ class RefuseEveryClass(pickle.Unpickler):
         raise pickle.UnpicklingError(f"refused to load {module}.{name}")
 
 
-def load_params(path):
-    """The hyperparameter dict in a params file, e.g. {'lr': 0.001, 'gamma': 0.999}."""
+def load_params(path, config):
+    """The tuned flags in a params file, e.g. {'LEARNING_RATE': 0.001, 'NUM_ENVS': 8}, checked
+    against config: each must be a flag, of the flag's type, and pass check_config."""
     if not os.path.isfile(path):
         raise UsageError(f"PARAMS_PATH={path}: no such file; write one with FINETUNE=True")
     try:
@@ -955,16 +1245,27 @@ def load_params(path):
             params = RefuseEveryClass(f).load()
     except Exception as e:
         raise UsageError(f"PARAMS_PATH={path}: not a params file ({e})") from None
-    ok = (isinstance(params, dict) and
-          all(isinstance(params.get(k), (int, float)) and not isinstance(params.get(k), bool)
-              for k in ('lr', 'gamma')))
-    if not ok or not (params['lr'] > 0 and 0 < params['gamma'] <= 1):
-        raise UsageError(f"PARAMS_PATH={path}: expected a dict with 'lr' > 0 and 0 < 'gamma' <= 1")
+    if not isinstance(params, dict):
+        raise UsageError(f"PARAMS_PATH={path}: expected a dict of flag names and values")
+    for name, value in params.items():
+        kind = OPTIONAL_FLAGS.get(name, type(config.get(name)))
+        if kind not in (int, float):
+            raise UsageError(f"PARAMS_PATH={path}: {name!r} is not a numeric flag (a params file "
+                             "maps flag names to values; write a new one with FINETUNE=True)")
+        if isinstance(value, bool) or not isinstance(value, int if kind is int else (int, float)):
+            raise UsageError(f"PARAMS_PATH={path}: {name}={value!r}: must be "
+                             + ('an integer' if kind is int else 'a number'))
+    try:
+        check_config({**config, **params})
+    except UsageError as e:
+        raise UsageError(f"PARAMS_PATH={path}: {e}") from None
     return params
 
 
 def save_params_file(path, params):
-    atomic_write(path, lambda f: pickle.dump({k: float(v) for k, v in params.items()}, f))
+    """params as a plain dict of flag names and Python ints and floats."""
+    plain = {name: int(v) if isinstance(v, (int, np.integer)) else float(v) for name, v in params.items()}
+    atomic_write(path, lambda f: pickle.dump(plain, f))
 
 
 # ==========================================================================================
@@ -979,11 +1280,11 @@ def run(config):
     if (not config['TRAIN'] and not config['FINETUNE']) or config['RESUME']:
         read_checkpoint(config['MODEL_PATH'])
     if config['LOAD_PARAMS'] and not config['FINETUNE']:
-        load_params(config['PARAMS_PATH'])
+        load_params(config['PARAMS_PATH'], config)
 
     tuned = None
     if config['FINETUNE']:
-        tuned = Optimizer(config, device, config['PARAMS_PATH']).optimize(config['FINETUNE_TRIALS'])
+        tuned = Optimizer(config, device).optimize(config['FINETUNE_TRIALS'])
         if not config['TRAIN']:
             print(f"TRAIN=False: tuning only. Train with the tuned values: "
                   f"python main.py LOAD_PARAMS=True PARAMS_PATH={config['PARAMS_PATH']}")
@@ -1040,6 +1341,9 @@ def main(argv=None):
     except UsageError as e:
         print(f"main.py: error: {e}", file=sys.stderr)
         return 2
+    except TrainingDiverged as e:
+        print(f"main.py: error: {e}", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         return 130
     return 0

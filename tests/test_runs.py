@@ -153,42 +153,32 @@ class Boom:
 
 
 def test_params_file_round_trip_and_refusals(tmp_path):
+    defaults = main.parse_flags([])
     path = tmp_path / 'params.pkl'
-    main.save_params_file(str(path), {'lr': 0.002, 'gamma': 0.995})
-    assert main.load_params(str(path)) == {'lr': 0.002, 'gamma': 0.995}
+    main.save_params_file(str(path), {'LEARNING_RATE': 0.002, 'GAMMA': 0.995, 'NUM_ENVS': 8})
+    params = main.load_params(str(path), defaults)
+    assert params == {'LEARNING_RATE': 0.002, 'GAMMA': 0.995, 'NUM_ENVS': 8}
+    assert isinstance(params['NUM_ENVS'], int)
 
     evil = tmp_path / 'evil.pkl'
-    evil.write_bytes(pickle.dumps({'lr': Boom(), 'gamma': 0.99}))
+    evil.write_bytes(pickle.dumps({'LEARNING_RATE': Boom(), 'GAMMA': 0.99}))
     with pytest.raises(main.UsageError, match='PARAMS_PATH'):
-        main.load_params(str(evil))
+        main.load_params(str(evil), defaults)
     assert not (tmp_path / 'pwned.txt').exists() and not os.path.exists('pwned.txt')
 
-    wrong = tmp_path / 'wrong.pkl'
-    wrong.write_bytes(pickle.dumps({'lr': -1.0, 'gamma': 0.99}))
-    with pytest.raises(main.UsageError, match="'lr' > 0"):
-        main.load_params(str(wrong))
+    for bad, words in [({'lr': 0.001, 'gamma': 0.99}, "'lr' is not a numeric flag"),
+                       ({'MODEL_PATH': 'x.pth'}, "'MODEL_PATH' is not a numeric flag"),
+                       ({'NUM_ENVS': 8.5}, "NUM_ENVS=8.5: must be an integer"),
+                       ({'BASELINE': 1}, "'BASELINE' is not a numeric flag"),
+                       ({'LEARNING_RATE': -1.0}, "LEARNING_RATE=-1.0: must be > 0"),
+                       ([0.001, 0.99], "expected a dict")]:
+        wrong = tmp_path / 'wrong.pkl'
+        wrong.write_bytes(pickle.dumps(bad))
+        with pytest.raises(main.UsageError, match=f"PARAMS_PATH=.*{words}"):
+            main.load_params(str(wrong), defaults)
     result = run_main(['LOAD_PARAMS=True', f'PARAMS_PATH={wrong}'], tmp_path)
     assert result.returncode == 2 and 'PARAMS_PATH' in result.stderr
     assert not (tmp_path / 'model').exists()
-
-
-def test_finetune_end_to_end(tiny, tmp_path):
-    params = tmp_path / 'params.pkl'
-    model = tmp_path / 'model.pth'
-    result = run_main([*tiny, 'FINETUNE=True', 'FINETUNE_TRIALS=2', 'FINETUNE_STEPS=3000',
-                       f'PARAMS_PATH={params}', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.count('Trial ') == 2
-    best = main.load_params(str(params))
-    assert set(best) == {'lr', 'gamma'} and 1e-4 <= best['lr'] <= 1e-2
-    assert f"Training with lr={best['lr']:.3g}" in result.stdout and 'the study just run' in result.stdout
-    assert torch.load(model, weights_only=True)['config']['LEARNING_RATE'] == pytest.approx(best['lr'])
-
-    # LOAD_PARAMS=True trains with the saved parameters and says so
-    result = run_main([*tiny, 'LOAD_PARAMS=True', f'PARAMS_PATH={params}', f'MODEL_PATH={model}',
-                       'SAVE_VIDEO=False'], tmp_path)
-    assert result.returncode == 0, result.stderr
-    assert f"(from {params})" in result.stdout
 
 
 def test_video_has_one_frame_per_step_plus_the_first(tmp_path):

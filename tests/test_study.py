@@ -1,0 +1,190 @@
+"""The Optuna study (4.4): a real tiny study, workers sharing it, a killed worker, a diverging
+trial, bad storages, and (when a server is given) two workers on PostgreSQL."""
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import imageio.v2 as imageio
+import optuna
+import pytest
+import torch
+
+import main
+from conftest import ROOT, run_main
+
+# A trial here trains 1 seed for 3,000 steps: seconds, not minutes.
+STUDY = ['FINETUNE=True', 'TRAIN=False', 'FINETUNE_SEEDS=1', 'FINETUNE_STEPS=3000']
+
+
+def study_args(tiny, tmp_path, *extra):
+    return [*tiny, *STUDY, f'STORAGE={tmp_path}/study.log', f'PARAMS_PATH={tmp_path}/params.pkl',
+            f'MODEL_PATH={tmp_path}/model/model.pth', *extra]
+
+
+def load_study(storage, name='reinforce'):
+    return optuna.load_study(study_name=name, storage=main.make_storage(str(storage)))
+
+
+def states(study):
+    return sorted(t.state.name for t in main.counted_trials(study))
+
+
+def test_the_search_space_holds_the_defaults_and_a_new_study_starts_with_them(tmp_path):
+    config = main.parse_flags([f'STORAGE={tmp_path}/study.log'])
+    assert main.in_search_space(config)
+    study = main.open_study(config)
+    [first] = study.trials
+    assert first.state == optuna.trial.TrialState.WAITING
+    assert first.system_attrs['fixed_params'] == {n: config[n] for n in main.Optimizer.SEARCH_SPACE}
+    main.open_study(config)           # opened again: continued, not queued twice
+    assert len(load_study(tmp_path / 'study.log').trials) == 1
+
+
+def test_a_tiny_study_end_to_end_then_continued_then_loaded(tiny, tmp_path):
+    result = run_main(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=3'), tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.count('trials done') == 3
+    assert len(main.counted_trials(load_study(tmp_path / 'study.log'))) == 3
+    params = main.load_params(str(tmp_path / 'params.pkl'), main.parse_flags([]))
+    assert set(params) == set(main.Optimizer.SEARCH_SPACE)
+    assert isinstance(params['NUM_ENVS'], int) and isinstance(params['LEARNING_RATE'], float)
+    best = load_study(tmp_path / 'study.log').best_trial
+    assert params == best.params
+    for kind in ('history', 'importances'):
+        image = imageio.imread(tmp_path / f'reinforce-{kind}.png')
+        assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 300
+
+    # A rerun continues the study: with the same budget nothing is left to do, with a larger
+    # one it runs only the missing trials.
+    result = run_main(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=3'), tmp_path)
+    assert result.returncode == 0 and '3 there already' in result.stdout
+    assert 'trials done' not in result.stdout
+    result = run_main(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=4'), tmp_path)
+    assert result.returncode == 0 and result.stdout.count('trials done') == 1
+    assert len(main.counted_trials(load_study(tmp_path / 'study.log'))) == 4
+
+    # LOAD_PARAMS=True trains with every tuned flag, and says which
+    params = main.load_params(str(tmp_path / 'params.pkl'), main.parse_flags([]))
+    result = run_main([*tiny, 'LOAD_PARAMS=True', f'PARAMS_PATH={tmp_path}/params.pkl',
+                       'MAX_ENV_STEPS=2000', f'MODEL_PATH={tmp_path}/model.pth', 'SAVE_VIDEO=False'],
+                      tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert f"Training with the tuned flags from {tmp_path}/params.pkl" in result.stdout
+    saved = torch.load(tmp_path / 'model.pth', weights_only=True)['config']
+    assert all(saved[name] == value for name, value in params.items())
+
+
+def start_worker(args, cwd):
+    env = {**os.environ, 'SDL_VIDEODRIVER': 'dummy', 'PYTHONUNBUFFERED': '1'}
+    return subprocess.Popen([sys.executable, os.path.join(ROOT, 'main.py'), *args], cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def run_two_workers(args, cwd):
+    workers = [start_worker(args, cwd) for _ in range(2)]
+    outputs = [w.communicate(timeout=600) for w in workers]
+    for w, (out, err) in zip(workers, outputs):
+        assert w.returncode == 0, err
+    return [out for out, _ in outputs]
+
+
+def test_two_workers_on_one_journal_file_run_exactly_the_budget(tiny, tmp_path):
+    outputs = run_two_workers(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=6'), tmp_path)
+    assert all('trials done' in out for out in outputs)       # both did some of the work
+    assert sum(out.count('trials done') for out in outputs) == 6
+    study = load_study(tmp_path / 'study.log')
+    assert len(main.counted_trials(study)) == 6
+    assert all(t.state.is_finished() for t in study.trials)
+
+
+def test_a_worker_killed_mid_trial_loses_nothing_and_its_trial_runs_again(tiny, tmp_path):
+    # Longer trials (40,000 steps) so that the kill lands inside one
+    args = study_args(tiny, tmp_path, 'FINETUNE_TRIALS=2', 'FINETUNE_STEPS=40000')
+    worker = start_worker(args, tmp_path)
+    deadline = time.time() + 120
+    running = []
+    while not running and time.time() < deadline:
+        time.sleep(0.2)
+        if (tmp_path / 'study.log').exists():
+            running = [t for t in load_study(tmp_path / 'study.log').trials
+                       if t.state.name == 'RUNNING' and t.params]
+    worker.send_signal(signal.SIGKILL)
+    worker.wait()
+    assert running, "no trial was running"
+    lost = running[0]
+
+    result = run_main([*args, 'HEARTBEAT_SECONDS=1'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert f"Trial {lost.number} was lost" in result.stdout
+    study = load_study(tmp_path / 'study.log')
+    assert study.trials[lost.number].state.name == 'FAIL'
+    [rerun] = [t for t in study.trials if t.user_attrs.get('rerun_of') == lost.number]
+    assert rerun.params == lost.params and rerun.state.is_finished()
+    assert len(main.counted_trials(study)) == 2
+    assert all(t.state.is_finished() for t in main.counted_trials(study))
+    assert not [f for f in os.listdir(tmp_path) if '.tmp' in f]
+
+
+def test_a_diverging_trial_fails_and_the_study_goes_on(tiny, tmp_path, monkeypatch, capsys):
+    config = main.parse_flags(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=3'))
+    poisoned = {'trial': None}
+    original_loss, original_suggest = main.reinforce_loss, main.Optimizer.suggest_flags
+
+    def reinforce_loss(*args):
+        loss, entropy = original_loss(*args)
+        return (loss * float('nan') if poisoned['trial'] == 1 else loss), entropy
+
+    def suggest_flags(self, trial):
+        poisoned['trial'] = trial.number
+        # short episodes, so that the trial updates within its 3,000 steps
+        return {**original_suggest(self, trial), 'NUM_ENVS': 4, 'TRAIN_TIME_LIMIT': 300}
+    monkeypatch.setattr(main, 'reinforce_loss', reinforce_loss)
+    monkeypatch.setattr(main.Optimizer, 'suggest_flags', suggest_flags)
+    main.Optimizer(config, torch.device('cpu')).optimize(config['FINETUNE_TRIALS'])
+    study = load_study(tmp_path / 'study.log')
+    assert [t.state.name for t in study.trials] == ['COMPLETE', 'FAIL', 'COMPLETE']
+    assert 'training diverged at env step' in study.trials[1].user_attrs['failure']
+    assert len(main.counted_trials(study)) == 3       # a diverged trial uses up the budget
+    assert 'Trial 1: FAILED (training diverged at env step' in capsys.readouterr().out
+
+
+@pytest.mark.parametrize('storage, words', [
+    ('study.db', 'use a path ending in .log'),
+    ('garbage.log', 'cannot open the study (ValueError: not an Optuna journal file'),
+    ('postgresql://user:secret@127.0.0.1:1/nothing', 'cannot open the study (OperationalError'),
+])
+def test_a_storage_that_is_not_one_is_refused(tmp_path, storage, words):
+    (tmp_path / 'garbage.log').write_text('not a journal\n')
+    result = run_main(['FINETUNE=True', f'STORAGE={storage}'], tmp_path)
+    assert result.returncode == 2 and words in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and 'secret' not in result.stderr
+    assert (tmp_path / 'garbage.log').read_text() == 'not a journal\n'
+    assert sorted(os.listdir(tmp_path)) == ['garbage.log']
+
+
+@pytest.mark.skipif(not os.environ.get('TEST_POSTGRES_URL'),
+                    reason='no PostgreSQL server: set TEST_POSTGRES_URL=postgresql://... '
+                           '(.ci/run starts one)')
+def test_two_workers_on_postgresql_run_exactly_the_budget(tiny, tmp_path):
+    url, name = os.environ['TEST_POSTGRES_URL'], f'test-{uuid.uuid4().hex[:8]}'
+    args = [*tiny, *STUDY, f'STORAGE={url}', f'STUDY_NAME={name}', 'FINETUNE_TRIALS=4',
+            f'PARAMS_PATH={tmp_path}/params.pkl', f'MODEL_PATH={tmp_path}/model.pth']
+    outputs = run_two_workers(args, tmp_path)
+    assert sum(out.count('trials done') for out in outputs) == 4
+    study = load_study(url, name)
+    assert len(main.counted_trials(study)) == 4
+    assert all(t.state.is_finished() for t in study.trials)
+
+
+def test_finetune_then_train_uses_the_best_flags(tiny, tmp_path):
+    args = study_args(tiny, tmp_path, 'FINETUNE_TRIALS=2', 'TRAIN=True', 'MAX_ENV_STEPS=2000',
+                      'SAVE_VIDEO=False')
+    result = run_main(args, tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert 'Training with the tuned flags from the study just run' in result.stdout
+    best = load_study(tmp_path / 'study.log').best_trial.params
+    saved = torch.load(tmp_path / 'model' / 'model.pth', weights_only=True)['config']
+    assert all(saved[name] == value for name, value in best.items())
