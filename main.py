@@ -4,10 +4,11 @@
 Run:   python main.py                      (train, evaluate, save model/model.pth and a video)
        python main.py --help               (every flag, its default and what it does)
        python main.py TRAIN=False          (load model/model.pth and evaluate it)
-       python main.py FINETUNE=True        (tune lr and gamma with Optuna, then train with them)
+       python main.py FINETUNE=True        (run or join the Optuna study, then train with its best)
 
 With the default flags a laptop CPU teaches the car to cross the mountain by the Gym criterion
-(a greedy mean return >= -110 on the standard 200-step env) in about a minute. The file follows
+(a greedy mean return >= -110 on the standard 200-step env) in about half a minute, and a run
+stops once a stricter mark is confirmed, in under two minutes. The file follows
 the article's sections in order; every place where it departs from the article's code says why,
 and README.md lists them all.
 """
@@ -35,6 +36,7 @@ import torch
 import torch.nn as nn
 import torch.optim as optim
 from optuna.trial import TrialState
+from torch.distributions import Categorical, Independent, Normal
 
 # ==========================================================================================
 # 4.1 Setting up the environment and hyperparameters: the flags
@@ -49,12 +51,12 @@ SAVE_VIDEO = True             # True: record one greedy episode of the trained c
 RENDER_MODE = None            # None: no window; 'human': show greedy episodes in a window
 TRAINING_EPISODES = 100_000   # most training episodes in a run (the run usually stops sooner)
 FINETUNE_TRIALS = 20          # trials of the study, counted across all its workers
-GAMMA = 0.995                 # discount factor gamma in G_t = r_t + gamma * G_{t+1}
-LEARNING_RATE = 1e-3          # Adam learning rate of the policy network
+GAMMA = 0.9964                # discount factor gamma in G_t = r_t + gamma * G_{t+1}
+LEARNING_RATE = 1.26e-3       # Adam learning rate of the policy network
 
 # What a real run needs
 SEED = 0                      # seeds python, numpy, torch, the action sampler and the training envs
-DEVICE = 'auto'               # 'auto' (cuda, then mps, then cpu), 'cpu', 'cuda' or 'mps'
+DEVICE = 'auto'               # 'auto' (the fastest for these small networks: cpu), 'cpu', 'cuda', 'mps'
 THREADS = 2                   # CPU threads of PyTorch in an update (a run depends on it, as on SEED)
 ENV_ID = 'MountainCar-v0'     # the Gymnasium environment
 MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=False and RESUME
@@ -72,21 +74,23 @@ CONFIRM_EPISODES = 500        # greedy episodes, on fresh seeds, that must confi
 EVAL_INTERVAL = 50_000        # evaluate (and print a line) every this many env steps
 EVAL_GIVE_UP = True           # True: an evaluation ends once it can no longer pass (same verdict)
 
-# What makes REINFORCE work on MountainCar (each is measured in README.md)
-TRAIN_TIME_LIMIT = 5000       # steps before a training episode is cut off; None: never (article)
+# What makes REINFORCE work on MountainCar (each is measured in README.md). The values of the
+# flags that the Optuna study tunes (Optimizer.SEARCH_SPACE) are its best trial's, rounded.
+TRAIN_TIME_LIMIT = 10_000     # steps before a training episode is cut off; None: never (article)
 BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of the cut; False: 0
-NUM_ENVS = 32                 # environments stepped side by side, one batched forward pass
-EPISODES_PER_UPDATE = 16      # update once this many episodes have finished (the article: 1) ...
-UPDATE_STEPS = 8192           # ... or once the finished ones hold this many steps; None: no cap
+NUM_ENVS = 4                  # environments stepped side by side, one batched forward pass
+EPISODES_PER_UPDATE = 8       # update once this many episodes have finished (the article: 1) ...
+UPDATE_STEPS = 1024           # ... or once the finished ones hold this many steps; None: no cap
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
-VALUE_LEARNING_RATE = 3e-3    # Adam learning rate of the value network
+VALUE_LEARNING_RATE = 1.15e-3  # Adam learning rate of the value network
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
 NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0, std 1
-ENTROPY_COEF = 0.01           # weight of the entropy bonus that keeps the policy exploring
-POLICY_AVERAGE = 0.05         # evaluate and save avg <- avg + this * (theta - avg); 1: theta itself
+ENTROPY_COEF = 0.0074         # weight of the entropy bonus that keeps the policy exploring
+POLICY_AVERAGE = 0.61         # evaluate and save avg <- avg + this * (theta - avg); 1: theta itself
 SUCCESS_GUARD = True          # True: a batch where no episode reached the goal trains only H(pi)
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
 HIDDEN_DIM = 128              # units in each hidden layer (the article: 128)
+INIT_STD = 1.0                # Gaussian policy (continuous actions): sigma before training
 
 # The Optuna study (FINETUNE=True)
 STORAGE = 'model/study.log'   # a path ending in .log: a journal file; or postgresql://user:pw@host/db
@@ -99,6 +103,12 @@ HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker
 # Seeds of the evaluation episodes: far from the training seeds (SEED * 1000 + env index)
 VALIDATION_SEED = 1_000_000   # periodic evaluations during training and Optuna's objective
 TEST_SEED = 2_000_000         # the final evaluation of a run
+
+# The flags above are for MountainCar-v0. For another ENV_ID these replace them, unless given on
+# the command line (MountainCarContinuous-v0: rewards are not all -1, so no evaluation gives up).
+ENV_DEFAULTS = {
+    'MountainCarContinuous-v0': {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
+}
 
 # Flags whose default is None, with the type of the value they take otherwise
 OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': float,
@@ -174,6 +184,55 @@ class PolicyNetwork(nn.Module):
         # pi(a|s) = softmax(f(s; theta))_a
         return torch.softmax(self.logits(x), dim=-1)
 
+    # Every policy network has the next two methods, so that REINFORCE never asks which it has.
+    def distribution(self, x):
+        """pi(.|s) as a torch distribution: REINFORCE uses its log_prob and entropy, and the
+        greedy evaluation its mode (here the most probable action)."""
+        return Categorical(logits=self.logits(x))
+
+    def sample(self, x, rng):
+        """a ~ pi(.|s) for a batch of states, as a numpy array: the collection loop's one call."""
+        action_probs = self(x).cpu().numpy()
+        # Inverse-CDF sampling with u ~ U(0, 1): a is the first action with P(A <= a) >= u, that
+        # is the number of actions before it whose cumulative probability is below u. The last
+        # action's cumulative probability (1, up to rounding) is left out, so rounding can never
+        # give an action past the last. numpy does this in a quarter of the time that
+        # Categorical.sample (torch.multinomial) takes on a batch of 32.
+        u = rng.random((len(action_probs), 1))
+        return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
+
+
+class ContinuousPolicyNetwork(nn.Module):
+    """3.1.2: the Gaussian policy of 2.1.1, for continuous actions (MountainCarContinuous-v0):
+    pi(a|s) = N(a; mu(s; theta), sigma^2), mu from the same 3-layer MLP, log sigma one learned
+    number per action dimension (it does not depend on s). The env receives a clipped to its
+    bounds (the ClipAction wrapper); the log-probability is of the sample a itself."""
+
+    def __init__(self, state_dim, action_dim, hidden_dim=128, obs_low=None, obs_high=None,
+                 init_std=1.0):
+        super().__init__()
+        self.scale = make_scaler(state_dim, obs_low, obs_high)
+        self.fc1 = nn.Linear(state_dim, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc3 = nn.Linear(hidden_dim, action_dim)
+        self.apply(init_weights)
+        self.log_std = nn.Parameter(torch.full((action_dim,), float(np.log(init_std))))
+
+    def mean(self, x):
+        """mu(s; theta)"""
+        x = torch.relu(self.fc1(self.scale(x)))
+        x = torch.relu(self.fc2(x))
+        return self.fc3(x)
+
+    def distribution(self, x):
+        # Independent(..., 1): an action vector's log-probability is the sum over its dimensions
+        return Independent(Normal(self.mean(x), self.log_std.exp()), 1)
+
+    def sample(self, x, rng):
+        mean = self.mean(x).cpu().numpy()
+        std = self.log_std.exp().cpu().numpy()
+        return (mean + std * rng.standard_normal(mean.shape)).astype(np.float32)   # a = mu + sigma z
+
 
 class ValueNetwork(nn.Module):
     """V(s; w) ~ E[G_t | s_t = s] / RETURN_SCALE: the baseline b(s) of REINFORCE with baseline.
@@ -225,7 +284,7 @@ def compute_discounted_rewards(rewards, gamma, final_value=0.0):
 class Episode:
     """One finished episode: observations s_t, actions a_t, rewards r_t, and how it ended."""
     observations: np.ndarray  # (T, state_dim) float32
-    actions: np.ndarray       # (T,) int64
+    actions: np.ndarray       # (T,) int64, or (T, action_dim) float32 for continuous actions
     rewards: np.ndarray       # (T,) float32
     terminated: bool          # True: reached the goal; False: cut off by the time limit
     final_observation: np.ndarray  # (state_dim,) s_T, the state after the last step
@@ -236,21 +295,28 @@ class EpisodeRecorder:
     """The steps of one episode in progress, kept as packed float32 (no Python object per step),
     so that an episode of tens of thousands of steps costs kilobytes, not megabytes."""
 
-    def __init__(self, first_update):
+    def __init__(self, first_update, continuous=False):
         self.first_update = first_update
+        self.continuous = continuous
         self.observations = array.array('f')
-        self.actions = array.array('q')
+        self.actions = array.array('f' if continuous else 'q')
         self.rewards = array.array('f')
+        # a discrete action is one int; a continuous one, a list of floats
+        self.add_action = self.actions.extend if continuous else self.actions.append
 
     def add(self, observation, action, reward):
         self.observations.frombytes(observation.tobytes())   # the float32 features, as they are
-        self.actions.append(action)
+        self.add_action(action)
         self.rewards.append(reward)
 
     def finish(self, terminated, final_observation, state_dim):
+        if self.continuous:
+            actions = np.frombuffer(self.actions, dtype=np.float32).reshape(len(self.rewards), -1)
+        else:
+            actions = np.frombuffer(self.actions, dtype=np.int64)
         return Episode(
             observations=np.frombuffer(self.observations, dtype=np.float32).reshape(-1, state_dim),
-            actions=np.frombuffer(self.actions, dtype=np.int64),
+            actions=actions,
             rewards=np.frombuffer(self.rewards, dtype=np.float32),
             terminated=terminated,
             final_observation=final_observation,
@@ -263,9 +329,9 @@ def reinforce_loss(policy_network, observations, actions, advantages, entropy_co
 
     loss = -mean_t[ log pi(a_t|s_t) * A_t ] - beta * H,  with  H = -sum_a pi(a|s) log pi(a|s)
     """
-    log_probs = torch.log_softmax(policy_network.logits(observations), dim=-1)
-    log_prob = log_probs.gather(1, actions.unsqueeze(1)).squeeze(1)   # log pi(a_t|s_t)
-    entropy = -(log_probs.exp() * log_probs).sum(dim=-1).mean()
+    pi = policy_network.distribution(observations)
+    log_prob = pi.log_prob(actions)            # log pi(a_t|s_t)
+    entropy = pi.entropy().mean()
     return -(log_prob * advantages).mean() - entropy_coef * entropy, entropy
 
 
@@ -298,6 +364,7 @@ class REINFORCE:
         self.value_optimizer = optim.Adam(value_network.parameters(),
                                           lr=config['VALUE_LEARNING_RATE'])
         self.state_dim = envs[0].observation_space.shape[0]
+        self.continuous = isinstance(envs[0].action_space, gym.spaces.Box)
         self.episode = 0           # finished training episodes so far
         self.env_steps = 0         # training env steps so far
         self.updates = 0           # policy updates so far
@@ -313,20 +380,15 @@ class REINFORCE:
         seed = self.config['SEED']
         self.observations = np.stack(
             [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(self.envs)])
-        self.recorders = [EpisodeRecorder(self.updates) for _ in self.envs]
+        self.recorders = [self.new_recorder() for _ in self.envs]
+
+    def new_recorder(self):
+        return EpisodeRecorder(self.updates, self.continuous)
 
     @torch.inference_mode()   # no autograd bookkeeping: cheaper than no_grad on a batch of a few
     def sample_actions(self, observations):
         """a_t ~ pi(.|s_t) for every env at once: one forward pass for all of them."""
-        states = torch.from_numpy(observations).to(self.device)
-        action_probs = self.policy_network(states).cpu().numpy()
-        # Inverse-CDF sampling with u ~ U(0, 1): a_t is the first action a with P(A <= a) >= u,
-        # that is the number of actions before it whose cumulative probability is below u. The
-        # last action's cumulative probability (1, up to rounding) is left out, so rounding can
-        # never give an action past the last. numpy does this in a quarter of the time
-        # torch.multinomial takes on a batch of 32.
-        u = self.rng.random((len(action_probs), 1))
-        return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
+        return self.policy_network.sample(torch.from_numpy(observations).to(self.device), self.rng)
 
     def collect_episodes(self, n_episodes, max_steps=None, max_env_steps=float('inf')):
         """Steps all envs in lockstep until n_episodes have finished, or fewer that hold
@@ -354,7 +416,7 @@ class REINFORCE:
                 if terminated or truncated:
                     finished.append(recorder.finish(terminated, next_observation, self.state_dim))
                     finished_steps += len(recorder.actions)
-                    self.recorders[i] = EpisodeRecorder(self.updates)
+                    self.recorders[i] = self.new_recorder()
                     next_observation, _ = env.reset()
                 self.observations[i] = next_observation
             self.env_steps += len(self.envs)
@@ -568,8 +630,9 @@ class REINFORCE:
             'episode': self.episode,
             'env_steps': self.env_steps,
             'updates': self.updates,
+            'policy_class': type(self.policy_network).__name__,
             'network': {'state_dim': self.state_dim,
-                        'action_dim': int(self.envs[0].action_space.n),
+                        'action_dim': action_dim(self.envs[0].action_space),
                         'hidden_dim': self.config['HIDDEN_DIM']},
             'config': plain_config(self.config),
         }
@@ -610,8 +673,9 @@ def progress_line(record, episodes, steps_per_second, stats):
 
 @torch.inference_mode()
 def greedy_actions(policy_network, observations, device):
+    """The mode of pi(.|s): the most probable action, or the Gaussian's mean."""
     states = torch.as_tensor(observations, dtype=torch.float32, device=device)
-    return policy_network(states).argmax(dim=-1).cpu().numpy()
+    return policy_network.distribution(states).mode.cpu().numpy()
 
 
 def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu', pass_mark=None):
@@ -623,7 +687,7 @@ def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'
     their mean is below pass_mark no remaining step can lift it back. An untrained policy's
     evaluation then ends after 111 steps instead of 200, with the same pass or fail.
     """
-    envs = [gym.make(env_id) for _ in range(n_episodes)]
+    envs = [make_env(env_id) for _ in range(n_episodes)]
     observations = np.stack([env.reset(seed=first_seed + i)[0] for i, env in enumerate(envs)])
     returns = [0.0] * n_episodes
     reached_goal = [False] * n_episodes
@@ -658,7 +722,7 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
     """
     # rgb_array frames need no window: SDL's dummy video driver stops pygame looking for a display
     os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')
-    env = gym.make(env_id, render_mode='rgb_array')
+    env = make_env(env_id, render_mode='rgb_array')
     observation, _ = env.reset(seed=seed)
     frames = [env.render()]
     done = False
@@ -680,7 +744,7 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
 
 def show_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'):
     """RENDER_MODE='human': greedy episodes in a window."""
-    env = gym.make(env_id, render_mode='human')
+    env = make_env(env_id, render_mode='human')
     for k in range(n_episodes):
         observation, _ = env.reset(seed=first_seed + k)
         done, total = False, 0.0
@@ -1033,7 +1097,7 @@ def parse_value(name, text, default):
 
 def parse_flags(argv):
     """The config for this run: the defaults, overridden by NAME=value arguments."""
-    config = default_config()
+    config, given = default_config(), {}
     for arg in argv:
         name, sep, text = arg.partition('=')
         if not sep:
@@ -1041,7 +1105,9 @@ def parse_flags(argv):
                              "(python main.py --help lists them)")
         if name not in config:
             raise UsageError(f"unknown flag '{name}' (python main.py --help lists the flags)")
-        config[name] = parse_value(name, text, config[name])
+        given[name] = parse_value(name, text, config[name])
+    config.update(ENV_DEFAULTS.get(given.get('ENV_ID', config['ENV_ID']), {}))
+    config.update(given)
     check_config(config)
     return config
 
@@ -1077,11 +1143,14 @@ def check_config(config):
             f"STORAGE={hide_password(config['STORAGE'])}: use a path ending in .log (a journal file) "
             "or a database URL such as postgresql://user:password@host/db")
     try:
-        spec = gym.spec(config['ENV_ID'])
+        gym.spec(config['ENV_ID'])
     except gym.error.Error:
         raise UsageError(f"ENV_ID={config['ENV_ID']}: not a registered Gymnasium env") from None
-    require(spec.id.startswith('MountainCar-'),
-            f"ENV_ID={config['ENV_ID']}: this script is written for MountainCar-v0 (discrete actions)")
+    require(config['ENV_ID'] in ('MountainCar-v0', *ENV_DEFAULTS),
+            f"ENV_ID={config['ENV_ID']}: use MountainCar-v0 or {', '.join(ENV_DEFAULTS)}")
+    require(not config['EVAL_GIVE_UP'] or config['ENV_ID'] == 'MountainCar-v0',
+            "EVAL_GIVE_UP=True needs MountainCar-v0, where every reward is -1; use EVAL_GIVE_UP=False")
+    require(config['INIT_STD'] > 0, f"INIT_STD={config['INIT_STD']}: must be > 0")
 
 
 def help_text():
@@ -1099,24 +1168,33 @@ def plain_config(config):
 
 
 def choose_device(name):
+    """The device, and why it was chosen."""
     if name == 'auto':
-        if torch.cuda.is_available():
-            name = 'cuda'
-        elif torch.backends.mps.is_available():
-            name = 'mps'
-        else:
-            name = 'cpu'
-    elif name == 'cuda' and not torch.cuda.is_available():
+        # Every policy here is a 128-128 MLP fed a few states per step: on a GPU each step would
+        # add a host-device copy and a kernel launch per layer, costing more than the arithmetic
+        # it moves (Stable-Baselines3 warns of the same for its MLP policies).
+        return torch.device('cpu'), "auto: small MLPs run fastest on the CPU; DEVICE=cuda or mps to override"
+    if name == 'cuda' and not torch.cuda.is_available():
         raise UsageError("DEVICE=cuda: no CUDA device here; use DEVICE=auto or DEVICE=cpu")
-    elif name == 'mps' and not torch.backends.mps.is_available():
+    if name == 'mps' and not torch.backends.mps.is_available():
         raise UsageError("DEVICE=mps: no Apple MPS device here; use DEVICE=auto or DEVICE=cpu")
-    return torch.device(name)
+    return torch.device(name), "DEVICE=" + name
 
 
 def seed_everything(seed):
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
+
+
+def make_env(env_id, **kwargs):
+    """gym.make, and for continuous actions a wrapper that clips them to the action space:
+    a Gaussian's sample can fall outside it, and MountainCarContinuous charges its energy
+    penalty on the action as given."""
+    env = gym.make(env_id, **kwargs)
+    if isinstance(env.action_space, gym.spaces.Box):
+        env = gym.wrappers.ClipAction(env)
+    return env
 
 
 def make_training_envs(config):
@@ -1126,7 +1204,7 @@ def make_training_envs(config):
     limit = config['TRAIN_TIME_LIMIT']
     # Gymnasium's passive env checker validates an env's API on its first steps, then only adds
     # a wrapper call to every step: off for the training envs (12% faster), on for evaluation.
-    return [gym.make(config['ENV_ID'], max_episode_steps=-1 if limit is None else limit,
+    return [make_env(config['ENV_ID'], max_episode_steps=-1 if limit is None else limit,
                      disable_env_checker=True)
             for _ in range(config['NUM_ENVS'])]
 
@@ -1136,10 +1214,18 @@ def close_envs(envs):
         env.close()
 
 
+def action_dim(action_space):
+    return action_space.shape[0] if isinstance(action_space, gym.spaces.Box) else int(action_space.n)
+
+
 def build_networks(config, env, device):
     state_dim = env.observation_space.shape[0]
     bounds = (env.observation_space.low, env.observation_space.high) if config['SCALE_OBS'] else (None, None)
-    policy = PolicyNetwork(state_dim, int(env.action_space.n), config['HIDDEN_DIM'], *bounds)
+    if isinstance(env.action_space, gym.spaces.Box):
+        policy = ContinuousPolicyNetwork(state_dim, env.action_space.shape[0], config['HIDDEN_DIM'],
+                                         *bounds, init_std=config['INIT_STD'])
+    else:
+        policy = PolicyNetwork(state_dim, int(env.action_space.n), config['HIDDEN_DIM'], *bounds)
     value = ValueNetwork(state_dim, config['HIDDEN_DIM'], *bounds)
     return policy.to(device), value.to(device)
 
@@ -1217,14 +1303,22 @@ def read_checkpoint(path):
     return checkpoint
 
 
+POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyNetwork)}
+
+
 def load_policy(path):
-    """The PolicyNetwork saved at path, in eval mode, on the CPU; its forward takes raw observations."""
+    """The policy network saved at path (whichever class was trained), in eval mode, on the CPU;
+    it takes raw observations."""
     checkpoint = read_checkpoint(path)
-    policy = PolicyNetwork(**checkpoint['network'])
+    name = checkpoint.get('policy_class', 'PolicyNetwork')
+    if name not in POLICY_CLASSES:
+        raise UsageError(f"MODEL_PATH={path}: an unknown policy network {name!r}")
+    cls = POLICY_CLASSES[name]
+    policy = cls(**checkpoint['network'])
     try:
         policy.load_state_dict(checkpoint['model'])
     except RuntimeError:
-        raise UsageError(f"MODEL_PATH={path}: its weights do not fit a PolicyNetwork") from None
+        raise UsageError(f"MODEL_PATH={path}: its weights do not fit a {cls.__name__}") from None
     return policy.eval()
 
 
@@ -1274,8 +1368,8 @@ def save_params_file(path, params):
 
 def run(config):
     """Does what the flags ask, and returns a summary dict (the benchmarks read it)."""
-    device = choose_device(config['DEVICE'])
-    print(f"Device: {device}")
+    device, why = choose_device(config['DEVICE'])
+    print(f"Device: {device} ({why})")
     # Check the files this run will read before doing any work.
     if (not config['TRAIN'] and not config['FINETUNE']) or config['RESUME']:
         read_checkpoint(config['MODEL_PATH'])
@@ -1312,7 +1406,10 @@ def run(config):
         policy = trainer.average_policy.eval()
     else:
         policy = load_policy(config['MODEL_PATH']).to(device)
-        print(f"Loaded model from {config['MODEL_PATH']}")
+        # evaluated on the env it was trained on, whatever ENV_ID says now
+        trained_on = read_checkpoint(config['MODEL_PATH'])['config'].get('ENV_ID', config['ENV_ID'])
+        config = {**config, 'ENV_ID': trained_on}
+        print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {trained_on})")
 
     result = evaluate_policy(policy, config['ENV_ID'], config['EVAL_EPISODES'], config['TEST_SEED'], device)
     summary['evaluation'] = result

@@ -14,9 +14,14 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from time_to_solve import int_list_arg, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
+# The defaults of issue 7, before the Optuna study replaced the nine flags it tunes
+ISSUE_7 = ['NUM_ENVS=32', 'EPISODES_PER_UPDATE=16', 'UPDATE_STEPS=8192', 'GAMMA=0.995',
+           'LEARNING_RATE=1e-3', 'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01',
+           'POLICY_AVERAGE=0.05', 'TRAIN_TIME_LIMIT=5000']
 BEFORE_ISSUE_7 = ['NUM_ENVS=32', 'EPISODES_PER_UPDATE=32', 'UPDATE_STEPS=None', 'GAMMA=0.999',
-                  'BOOTSTRAP_CUT=False', 'SUCCESS_GUARD=False', 'POLICY_AVERAGE=1',
-                  'CONFIRM_EPISODES=100', 'EVAL_GIVE_UP=False']
+                  'LEARNING_RATE=1e-3', 'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01',
+                  'TRAIN_TIME_LIMIT=5000', 'BOOTSTRAP_CUT=False', 'SUCCESS_GUARD=False',
+                  'POLICY_AVERAGE=1', 'CONFIRM_EPISODES=100', 'EVAL_GIVE_UP=False']
 VARIANTS = [
     ('defaults', []),
     ('no baseline (so no bootstrap at a cut either)', ['BASELINE=False']),
@@ -27,7 +32,7 @@ VARIANTS = [
     ("the article's gamma", ['GAMMA=0.99']),
     ('gamma 0.999', ['GAMMA=0.999']),
     ("a cut episode's return ends with 0, not V(s_T)", ['BOOTSTRAP_CUT=False']),
-    ('16 episodes per update, however many steps', ['UPDATE_STEPS=None']),
+    ('8 episodes per update, however many steps', ['UPDATE_STEPS=None']),
     ('batches without a success update pi too', ['SUCCESS_GUARD=False']),
     ('the trained weights evaluated and saved, not their average', ['POLICY_AVERAGE=1']),
     ('confirmation on 100 episodes, not 500', ['CONFIRM_EPISODES=100']),
@@ -38,6 +43,7 @@ VARIANTS = [
     ('one episode per update, one env (the article)', ['EPISODES_PER_UPDATE=1', 'NUM_ENVS=1']),
     ('32 envs, 32 episodes or 16,384 steps per update',
      ['NUM_ENVS=32', 'EPISODES_PER_UPDATE=32', 'UPDATE_STEPS=16384']),
+    ('the defaults of issue 7', ISSUE_7),
     ('the defaults before issue 7', BEFORE_ISSUE_7),
 ]
 

@@ -71,18 +71,19 @@ def main_benchmark(argv):
         rows.append(solve_one(seed, extra))
     raw_rates.append(raw_steps_per_second())
     raw = statistics.median(raw_rates)
-    print("\nseed | steps to first eval >= -110 | seconds | steps at stop | seconds | held-out mean (1000) | success")
+    mark = f"{main.reward_threshold(main.parse_flags(extra)['ENV_ID']):g}"   # -110, or 90 (continuous)
+    print(f"\nseed | steps to first eval >= {mark} | seconds | steps at stop | seconds | held-out mean (1000) | success")
     for r in rows:
         first_steps = f"{r['first_steps']:,}" if r['first_steps'] else 'never'
         first_seconds = f"{r['first_seconds']:.1f}" if r['first_seconds'] else '-'
         print(f"{r['seed']} | {first_steps} | {first_seconds} | {r['steps']:,} | {r['seconds']:.1f} | "
               f"{r['heldout_mean']:.2f} | {r['heldout_success']:.1%}")
-    print(f"steps to first -110: {describe([r['first_steps'] for r in rows], lambda v: f'{v / 1e6:.2f}M')}")
-    print(f"seconds to first -110: {describe([r['first_seconds'] for r in rows], lambda v: f'{v:.0f} s')}")
+    print(f"steps to first {mark}: {describe([r['first_steps'] for r in rows], lambda v: f'{v / 1e6:.2f}M')}")
+    print(f"seconds to first {mark}: {describe([r['first_seconds'] for r in rows], lambda v: f'{v:.0f} s')}")
     print(f"seconds of training: {describe([r['seconds'] for r in rows], lambda v: f'{v:.0f} s')}")
     print(f"held-out greedy mean return: {describe([r['heldout_mean'] for r in rows], lambda v: f'{v:.2f}')}")
-    solved = sum(r['heldout_mean'] >= -110 for r in rows)
-    print(f"seeds whose held-out mean >= -110: {solved} of {len(rows)}")
+    solved = sum(r['heldout_mean'] >= float(mark) for r in rows)
+    print(f"seeds whose held-out mean >= {mark}: {solved} of {len(rows)}")
     print(f"raw env, random actions: median {raw:,.0f} steps/s "
           f"(range {min(raw_rates):,.0f} .. {max(raw_rates):,.0f}, {len(raw_rates)} runs of 200,000 steps)")
     cost = statistics.median(r['seconds'] for r in rows) * raw

@@ -75,7 +75,7 @@ def test_unavailable_device_is_refused():
         pytest.skip('this machine has CUDA')
     with pytest.raises(main.UsageError, match='DEVICE=cuda'):
         main.choose_device('cuda')
-    assert main.choose_device('auto').type in ('cpu', 'mps')
+    assert main.choose_device('auto')[0].type == 'cpu'
 
 
 def test_readme_flag_table_matches_the_flags():

@@ -179,6 +179,8 @@ class FixedPolicy(torch.nn.Module):
     def forward(self, x):
         return self.probs[x[:, 0].long()]
 
+    sample = main.PolicyNetwork.sample     # the sampler under test, on these probabilities
+
 
 @pytest.mark.parametrize('probs', [[[0.2, 0.5, 0.3]], [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
 def test_sampled_actions_follow_the_policy(probs):

@@ -266,6 +266,11 @@ class PushWithVelocity(torch.nn.Module):
         push_right = (x[:, 1] >= 0).long()
         return torch.nn.functional.one_hot(push_right * 2, 3).float()
 
+    def distribution(self, x):
+        return torch.distributions.Categorical(probs=self(x))
+
+    sample = main.PolicyNetwork.sample     # samples from forward's probabilities
+
 
 @pytest.mark.parametrize('pass_mark', [-110.0, -119.0, -150.0])
 def test_an_evaluation_gives_up_only_when_it_cannot_pass(pass_mark):

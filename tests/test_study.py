@@ -110,7 +110,8 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_its_trial_runs_again(tiny, 
         time.sleep(0.2)
         if (tmp_path / 'study.log').exists():
             running = [t for t in load_study(tmp_path / 'study.log').trials
-                       if t.state.name == 'RUNNING' and t.params]
+                       if t.state.name == 'RUNNING'
+                       and len(t.params) == len(main.Optimizer.SEARCH_SPACE)]
     worker.send_signal(signal.SIGKILL)
     worker.wait()
     assert running, "no trial was running"
@@ -120,7 +121,8 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_its_trial_runs_again(tiny, 
     assert result.returncode == 0, result.stderr
     assert f"Trial {lost.number} was lost" in result.stdout
     study = load_study(tmp_path / 'study.log')
-    assert study.trials[lost.number].state.name == 'FAIL'
+    lost = study.trials[lost.number]
+    assert lost.state.name == 'FAIL'
     [rerun] = [t for t in study.trials if t.user_attrs.get('rerun_of') == lost.number]
     assert rerun.params == lost.params and rerun.state.is_finished()
     assert len(main.counted_trials(study)) == 2

@@ -1,0 +1,88 @@
+"""The policy networks behind one interface: the softmax policy and the Gaussian one (3.1.2)."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import main
+from conftest import run_main
+
+CONTINUOUS = ['ENV_ID=MountainCarContinuous-v0', 'TRAIN_TIME_LIMIT=300', 'NUM_ENVS=4',
+              'EPISODES_PER_UPDATE=4', 'TRAINING_EPISODES=8', 'EVAL_EPISODES=3',
+              'CONFIRM_EPISODES=5', 'EVAL_INTERVAL=1000', 'STOP_RETURN=None']
+
+
+def gaussian(std=0.7):
+    torch.manual_seed(0)
+    return main.ContinuousPolicyNetwork(2, 1, 16, np.array([-1.2, -0.07]), np.array([0.6, 0.07]),
+                                        init_std=std)
+
+
+def test_gaussian_log_prob_and_entropy_match_the_normal_formulas():
+    policy = gaussian(std=0.7)
+    states = torch.tensor([[-0.5, 0.0], [0.3, 0.05]])
+    actions = torch.tensor([[0.2], [-1.5]])
+    pi = policy.distribution(states)
+    mu, sigma = policy.mean(states).squeeze(1), 0.7
+    expected = -0.5 * ((actions.squeeze(1) - mu) / sigma) ** 2 - math.log(sigma) - 0.5 * math.log(2 * math.pi)
+    assert torch.allclose(pi.log_prob(actions), expected, atol=1e-5)
+    assert torch.allclose(pi.entropy(), torch.full((2,), 0.5 * math.log(2 * math.pi * math.e * sigma ** 2)))
+    assert torch.equal(pi.mode, policy.mean(states))       # the greedy action is the mean
+
+
+def test_gaussian_samples_follow_the_distribution():
+    policy = gaussian(std=0.5)
+    states = torch.zeros(20_000, 2)
+    with torch.no_grad():
+        actions = policy.sample(states, np.random.default_rng(0))
+        mu = policy.mean(states[:1]).item()
+    assert actions.shape == (20_000, 1) and actions.dtype == np.float32
+    assert abs(actions.mean() - mu) < 0.02 and abs(actions.std() - 0.5) < 0.02
+
+
+@pytest.mark.parametrize('make', [lambda: main.PolicyNetwork(2, 3, 16), gaussian],
+                         ids=['softmax', 'gaussian'])
+def test_the_loss_reaches_every_parameter(make):
+    policy = make()
+    states = torch.randn(64, 2) * 0.5
+    with torch.no_grad():
+        actions = torch.as_tensor(policy.sample(states, np.random.default_rng(1)))
+    loss, _ = main.reinforce_loss(policy, states, actions, torch.randn(64), 0.01)
+    loss.backward()
+    for name, p in policy.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_continuous_actions_are_recorded_as_sampled_and_clipped_for_the_env():
+    config = main.parse_flags([*CONTINUOUS, 'INIT_STD=5'])
+    trainer = main.build_trainer(config, torch.device('cpu'))
+    episodes = trainer.collect_episodes(4)
+    actions = np.concatenate([e.actions for e in episodes])
+    rewards = np.concatenate([e.rewards for e in episodes])
+    assert actions.ndim == 2 and actions.shape[1] == 1
+    assert np.abs(actions).max() > 1.5           # sigma 5: most samples fall outside [-1, 1]
+    assert rewards[~np.isclose(rewards, 100, atol=1)].min() >= -0.1 - 1e-6  # charged on the clip
+    main.close_envs(trainer.envs)
+
+
+def test_a_continuous_run_end_to_end_and_its_checkpoint_evaluated_as_trained(tmp_path):
+    model = tmp_path / 'model.pth'
+    result = run_main([*CONTINUOUS, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert 'MountainCarContinuous-v0 threshold of 90' in result.stdout
+    assert isinstance(main.load_policy(str(model)), main.ContinuousPolicyNetwork)
+    # the flags now say MountainCar-v0; the checkpoint says what it was trained on
+    result = run_main(['TRAIN=False', f'MODEL_PATH={model}', f'VIDEO_PATH={tmp_path}/v.mp4'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert 'ContinuousPolicyNetwork on MountainCarContinuous-v0' in result.stdout
+    assert 'MountainCarContinuous-v0 threshold of 90' in result.stdout
+    assert (tmp_path / 'v.mp4').stat().st_size > 0
+
+
+def test_env_defaults_apply_unless_the_flag_is_given():
+    assert main.parse_flags(['ENV_ID=MountainCarContinuous-v0'])['STOP_RETURN'] == 93.0
+    assert main.parse_flags(['ENV_ID=MountainCarContinuous-v0', 'STOP_RETURN=80'])['STOP_RETURN'] == 80.0
+    assert main.parse_flags([])['STOP_RETURN'] == -105.0
+    with pytest.raises(main.UsageError, match='EVAL_GIVE_UP=True needs MountainCar-v0'):
+        main.parse_flags(['ENV_ID=MountainCarContinuous-v0', 'EVAL_GIVE_UP=True'])
