@@ -105,7 +105,8 @@ VALIDATION_SEED = 1_000_000   # periodic evaluations during training and Optuna'
 TEST_SEED = 2_000_000         # the final evaluation of a run
 
 # The flags above are for MountainCar-v0. For another ENV_ID these replace them, unless given on
-# the command line (MountainCarContinuous-v0: rewards are not all -1, so no evaluation gives up).
+# the command line. MountainCarContinuous-v0 (the Gaussian policy): its rewards are not all -1,
+# so an evaluation cannot give up early; its best policies score ~94, so stop at 93 (threshold 90).
 ENV_DEFAULTS = {
     'MountainCarContinuous-v0': {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
 }

@@ -112,6 +112,40 @@ def test_reinforce_loss_gradient_matches_the_exact_policy_gradient():
     assert torch.linalg.norm(estimate - exact) < 0.05 * torch.linalg.norm(exact)
 
 
+def article_compute_policy_gradient(policy_network, trajectories, gamma=0.99):
+    """Section 3.3.1 of the article, as published but for its discounted rewards (3.2.2, the
+    same recurrence as main.compute_discounted_rewards): the sum over every step of
+    -log pi(a_t|s_t) * G_t, one step at a time."""
+    policy_gradients = []
+    for states, actions, rewards in trajectories:
+        discounted_rewards = main.compute_discounted_rewards(rewards, gamma)
+        for state, action, reward in zip(states, actions, discounted_rewards):
+            state_tensor = torch.tensor(state, dtype=torch.float32)
+            action_tensor = torch.tensor(action, dtype=torch.int64)
+            reward_tensor = torch.tensor(reward, dtype=torch.float32)
+            log_prob = torch.log(policy_network(state_tensor)[action_tensor])
+            policy_gradients.append(-log_prob * reward_tensor)
+    return torch.stack(policy_gradients).sum()
+
+
+def test_the_loss_is_the_articles_compute_policy_gradient_batched():
+    torch.manual_seed(0)
+    policy = main.PolicyNetwork(2, 3, hidden_dim=16)
+    rng = np.random.default_rng(0)
+    trajectories = [(rng.uniform(-1, 0.5, (t, 2)).astype(np.float32), rng.integers(0, 3, t),
+                     -np.ones(t, dtype=np.float32)) for t in (5, 9, 3)]
+    article = article_compute_policy_gradient(policy, trajectories)
+    states = torch.from_numpy(np.concatenate([s for s, _, _ in trajectories]))
+    actions = torch.from_numpy(np.concatenate([a for _, a, _ in trajectories]))
+    returns = torch.from_numpy(np.concatenate([main.compute_discounted_rewards(r, 0.99)
+                                               for _, _, r in trajectories]))
+    loss, _ = main.reinforce_loss(policy, states, actions, returns, entropy_coef=0.0)
+    # the article sums over the steps, main.py averages over them
+    torch.testing.assert_close(loss * len(returns), article)
+    params = list(policy.parameters())
+    torch.testing.assert_close(flat_grad(loss * len(returns), params), flat_grad(article, params))
+
+
 def test_entropy_term_is_the_mean_entropy():
     torch.manual_seed(0)
     policy = main.PolicyNetwork(2, 3, hidden_dim=8)
