@@ -111,6 +111,10 @@ ENV_DEFAULTS = {
     'MountainCarContinuous-v0': {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
 }
 
+# Seeds VALIDATION_SEED, VALIDATION_SEED + 1, ... up to this many: a run's evaluations draw
+# fresh ones each time (a 20M-step run uses under 100,000), and no other range may start in it.
+VALIDATION_SEEDS = 1_000_000
+
 # Flags whose default is None, with the type of the value they take otherwise
 OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': float,
                   'UPDATE_STEPS': int}
@@ -651,6 +655,12 @@ class REINFORCE:
         self.value_network.load_state_dict(checkpoint['value_model'])
         self.optimizer.load_state_dict(checkpoint['optimizer'])
         self.value_optimizer.load_state_dict(checkpoint['value_optimizer'])
+        # Adam's moment estimates continue; its learning rates are the flags' (load_state_dict
+        # would restore the checkpoint's, and a changed LEARNING_RATE would be silently ignored).
+        for optimizer, lr in ((self.optimizer, self.config['LEARNING_RATE']),
+                              (self.value_optimizer, self.config['VALUE_LEARNING_RATE'])):
+            for group in optimizer.param_groups:
+                group['lr'] = lr
         self.episode = checkpoint['episode']
         self.env_steps = checkpoint['env_steps']
         self.updates = checkpoint['updates']
@@ -1152,6 +1162,29 @@ def check_config(config):
     require(not config['EVAL_GIVE_UP'] or config['ENV_ID'] == 'MountainCar-v0',
             "EVAL_GIVE_UP=True needs MountainCar-v0, where every reward is -1; use EVAL_GIVE_UP=False")
     require(config['INIT_STD'] > 0, f"INIT_STD={config['INIT_STD']}: must be > 0")
+    check_seed_ranges(config)
+
+
+def check_seed_ranges(config):
+    """Training, validation and test episodes must never share a seed: an evaluation on a seed
+    that training used is not held out. Training env i of seed s starts from s * 1000 + i."""
+    last_study_seed = config['FINETUNE_SEED'] + config['FINETUNE_SEEDS'] - 1
+    ranges = {'SEED': (config['SEED'] * 1000, config['SEED'] * 1000 + config['NUM_ENVS']),
+              'FINETUNE_SEED': (config['FINETUNE_SEED'] * 1000,
+                                last_study_seed * 1000 + max(Optimizer.SEARCH_SPACE['NUM_ENVS'])),
+              'VALIDATION_SEED': (config['VALIDATION_SEED'],
+                                  config['VALIDATION_SEED'] + VALIDATION_SEEDS),
+              'TEST_SEED': (config['TEST_SEED'], config['TEST_SEED'] + config['EVAL_EPISODES'])}
+    names = list(ranges)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            if (a, b) == ('SEED', 'FINETUNE_SEED'):
+                continue        # two training ranges may share seeds: nothing is evaluated on them
+            (a_low, a_high), (b_low, b_high) = ranges[a], ranges[b]
+            if a_low < b_high and b_low < a_high:
+                raise UsageError(f"{a}={config[a]} and {b}={config[b]}: their episodes' seeds "
+                                 f"overlap ({a_low:,}..{a_high - 1:,} and {b_low:,}..{b_high - 1:,}); "
+                                 f"choose values whose ranges are apart")
 
 
 def help_text():

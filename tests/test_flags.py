@@ -86,3 +86,19 @@ def test_readme_flag_table_matches_the_flags():
     for name, default, comment in rows:
         assert default == repr(main.default_config()[name]), name
         assert comment == comments[name], name
+
+
+@pytest.mark.parametrize('flags, names', [
+    (['SEED=1000'], 'SEED=1000 and VALIDATION_SEED=1000000'),
+    (['SEED=2000'], 'SEED=2000 and TEST_SEED=2000000'),
+    (['FINETUNE_SEED=999'], 'FINETUNE_SEED=999 and VALIDATION_SEED=1000000'),
+    (['TEST_SEED=1500000'], 'VALIDATION_SEED=1000000 and TEST_SEED=1500000'),
+])
+def test_overlapping_seed_ranges_are_refused(flags, names):
+    with pytest.raises(main.UsageError, match=names):
+        main.parse_flags(flags)
+
+
+def test_the_default_seed_ranges_are_apart():
+    for seed in (0, 4, 100, 999):   # 100: the study's first training seed, allowed
+        main.parse_flags([f'SEED={seed}'])

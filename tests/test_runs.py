@@ -135,6 +135,18 @@ def test_resume_loads_weights_and_optimizer(tiny, tmp_path):
     assert (fresh.episode, fresh.env_steps, fresh.updates) == (trainer.episode, trainer.env_steps, trainer.updates)
 
 
+def test_resume_trains_with_the_learning_rates_of_the_flags(tiny, tmp_path):
+    trainer = tiny_trainer(tiny)
+    path = str(tmp_path / 'm.pth')
+    trainer.save_checkpoint(path)
+    resumed = main.build_trainer(main.parse_flags([*tiny, 'LEARNING_RATE=5e-4',
+                                                   'VALUE_LEARNING_RATE=2e-3']), torch.device('cpu'))
+    resumed.load_checkpoint(path)
+    assert [g['lr'] for g in resumed.optimizer.param_groups] == [5e-4]
+    assert [g['lr'] for g in resumed.value_optimizer.param_groups] == [2e-3]
+    assert trainer.optimizer.param_groups[0]['lr'] == main.parse_flags(tiny)['LEARNING_RATE']
+
+
 def test_missing_or_foreign_model_is_refused(tmp_path):
     result = run_main(['TRAIN=False', f'MODEL_PATH={tmp_path}/none.pth'], tmp_path)
     assert result.returncode == 2 and 'MODEL_PATH' in result.stderr and 'no such file' in result.stderr
