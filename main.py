@@ -90,6 +90,8 @@ POLICY_AVERAGE = 0.61         # evaluate and save avg <- avg + this * (theta - a
 SUCCESS_GUARD = True          # True: a batch where no episode reached the goal trains only H(pi)
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
 HIDDEN_DIM = 128              # units in each hidden layer (the article: 128)
+POLICY = 'mlp'                # 'mlp': feed-forward; 'lstm': recurrent (3.1.1), for HIDE_VELOCITY
+HIDE_VELOCITY = False         # True: the networks see the position only (a partially observed task)
 INIT_STD = 1.0                # Gaussian policy (continuous actions): sigma before training
 
 # The Optuna study (FINETUNE=True)
@@ -119,6 +121,7 @@ VALIDATION_SEEDS = 1_000_000
 OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': float,
                   'UPDATE_STEPS': int}
 RENDER_MODES = (None, 'human')
+POLICIES = ('mlp', 'lstm')
 DEVICES = ('auto', 'cpu', 'cuda', 'mps')
 # Steps per forward/backward pass in an update: bounds the memory an update needs.
 UPDATE_CHUNK = 4096
@@ -145,20 +148,25 @@ class ObservationScaler(nn.Module):
     state_dict and a loaded model takes raw observations.
     """
 
-    def __init__(self, low, high):
+    def __init__(self, low, high, hide_velocity=False):
         super().__init__()
         self.register_buffer('center', torch.as_tensor((high + low) / 2, dtype=torch.float32))
         self.register_buffer('half_range', torch.as_tensor((high - low) / 2, dtype=torch.float32))
+        # HIDE_VELOCITY zeroes MountainCar's second feature, the velocity (as Stable-Baselines3's
+        # "NoVel" envs do); the checkpoint records the flag, so a loaded model sees the same.
+        keep = torch.ones(len(low))
+        keep[1:] = 0.0 if hide_velocity else 1.0
+        self.register_buffer('keep', keep, persistent=False)
 
     def forward(self, x):
-        return (x - self.center) / self.half_range
+        return (x - self.center) / self.half_range * self.keep
 
 
-def make_scaler(state_dim, obs_low=None, obs_high=None):
+def make_scaler(state_dim, obs_low=None, obs_high=None, hide_velocity=False):
     """The scaler for the given bounds; with no bounds, one that leaves observations as they are."""
     if obs_low is None:
         obs_low, obs_high = -np.ones(state_dim), np.ones(state_dim)
-    return ObservationScaler(np.asarray(obs_low), np.asarray(obs_high))
+    return ObservationScaler(np.asarray(obs_low), np.asarray(obs_high), hide_velocity)
 
 
 def init_weights(m):
@@ -168,12 +176,38 @@ def init_weights(m):
         nn.init.constant_(m.bias, 0)
 
 
-class PolicyNetwork(nn.Module):
+class Policy(nn.Module):
+    """What REINFORCE and the evaluation ask of a policy network, besides distribution() and
+    sample(): start(n) before stepping n envs, forget(i) when env i starts a new episode, and
+    greedy(states). A feed-forward policy remembers nothing, so the first two do nothing."""
+
+    def start(self, n_envs):
+        pass
+
+    def forget(self, env_index):
+        pass
+
+    def greedy(self, x):
+        return self.distribution(x).mode
+
+
+def sample_categorical(action_probs, rng):
+    """a ~ Categorical(action_probs) for every row, by inverse-CDF sampling with u ~ U(0, 1): a is
+    the first action with P(A <= a) >= u, that is the number of actions before it whose
+    cumulative probability is below u. The last action's cumulative probability (1, up to
+    rounding) is left out, so rounding can never give an action past the last. numpy does this
+    in a quarter of the time that Categorical.sample (torch.multinomial) takes on a batch of 32."""
+    u = rng.random((len(action_probs), 1))
+    return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
+
+
+class PolicyNetwork(Policy):
     """4.2: pi(a|s; theta), a 3-layer MLP from a raw observation to action probabilities."""
 
-    def __init__(self, state_dim, action_dim, hidden_dim=128, obs_low=None, obs_high=None):
+    def __init__(self, state_dim, action_dim, hidden_dim=128, obs_low=None, obs_high=None,
+                 hide_velocity=False):
         super().__init__()
-        self.scale = make_scaler(state_dim, obs_low, obs_high)
+        self.scale = make_scaler(state_dim, obs_low, obs_high, hide_velocity)
         self.fc1 = nn.Linear(state_dim, hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, hidden_dim)
         self.fc3 = nn.Linear(hidden_dim, action_dim)
@@ -190,33 +224,27 @@ class PolicyNetwork(nn.Module):
         return torch.softmax(self.logits(x), dim=-1)
 
     # Every policy network has the next two methods, so that REINFORCE never asks which it has.
-    def distribution(self, x):
+    def distribution(self, x, lengths=None):
         """pi(.|s) as a torch distribution: REINFORCE uses its log_prob and entropy, and the
-        greedy evaluation its mode (here the most probable action)."""
+        greedy evaluation its mode (here the most probable action). lengths (of the episodes
+        that x lays end to end) matter to a recurrent policy only."""
         return Categorical(logits=self.logits(x))
 
     def sample(self, x, rng):
         """a ~ pi(.|s) for a batch of states, as a numpy array: the collection loop's one call."""
-        action_probs = self(x).cpu().numpy()
-        # Inverse-CDF sampling with u ~ U(0, 1): a is the first action with P(A <= a) >= u, that
-        # is the number of actions before it whose cumulative probability is below u. The last
-        # action's cumulative probability (1, up to rounding) is left out, so rounding can never
-        # give an action past the last. numpy does this in a quarter of the time that
-        # Categorical.sample (torch.multinomial) takes on a batch of 32.
-        u = rng.random((len(action_probs), 1))
-        return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
+        return sample_categorical(self(x).cpu().numpy(), rng)
 
 
-class ContinuousPolicyNetwork(nn.Module):
+class ContinuousPolicyNetwork(Policy):
     """3.1.2: the Gaussian policy of 2.1.1, for continuous actions (MountainCarContinuous-v0):
     pi(a|s) = N(a; mu(s; theta), sigma^2), mu from the same 3-layer MLP, log sigma one learned
     number per action dimension (it does not depend on s). The env receives a clipped to its
     bounds (the ClipAction wrapper); the log-probability is of the sample a itself."""
 
     def __init__(self, state_dim, action_dim, hidden_dim=128, obs_low=None, obs_high=None,
-                 init_std=1.0):
+                 init_std=1.0, hide_velocity=False):
         super().__init__()
-        self.scale = make_scaler(state_dim, obs_low, obs_high)
+        self.scale = make_scaler(state_dim, obs_low, obs_high, hide_velocity)
         self.fc1 = nn.Linear(state_dim, hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, hidden_dim)
         self.fc3 = nn.Linear(hidden_dim, action_dim)
@@ -229,7 +257,7 @@ class ContinuousPolicyNetwork(nn.Module):
         x = torch.relu(self.fc2(x))
         return self.fc3(x)
 
-    def distribution(self, x):
+    def distribution(self, x, lengths=None):
         # Independent(..., 1): an action vector's log-probability is the sum over its dimensions
         return Independent(Normal(self.mean(x), self.log_std.exp()), 1)
 
@@ -237,6 +265,57 @@ class ContinuousPolicyNetwork(nn.Module):
         mean = self.mean(x).cpu().numpy()
         std = self.log_std.exp().cpu().numpy()
         return (mean + std * rng.standard_normal(mean.shape)).astype(np.float32)   # a = mu + sigma z
+
+
+class RNNPolicyNetwork(Policy):
+    """3.1.1: pi(a_t|s_1..s_t; theta), an LSTM between two linear layers. Its memory (h, c)
+    carries what the observations so far say: with HIDE_VELOCITY, where the car is going.
+
+    While envs are stepped, self.memory holds one row of (h, c) per env (start, forget); the
+    update runs the LSTM over each whole episode from an empty memory."""
+
+    def __init__(self, state_dim, action_dim, hidden_dim=128, obs_low=None, obs_high=None,
+                 hide_velocity=False):
+        super().__init__()
+        self.scale = make_scaler(state_dim, obs_low, obs_high, hide_velocity)
+        self.fc1 = nn.Linear(state_dim, hidden_dim)
+        self.lstm = nn.LSTM(hidden_dim, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, action_dim)
+        self.apply(init_weights)
+        self.memory = None
+
+    def logits(self, x, memory=None):
+        """x: (T, B, state_dim), T steps of B episodes; the logits of every step, and the memory
+        after the last."""
+        y, memory = self.lstm(torch.relu(self.fc1(self.scale(x))), memory)
+        return self.fc2(y), memory
+
+    def distribution(self, x, lengths=None):
+        lengths = [len(x)] if lengths is None else lengths
+        episodes = torch.split(x, lengths)       # each from an empty memory, step by step
+        return Categorical(logits=torch.cat([self.logits(e.unsqueeze(1))[0].squeeze(1)
+                                             for e in episodes]))
+
+    @torch.inference_mode()
+    def start(self, n_envs):
+        h = torch.zeros(1, n_envs, self.lstm.hidden_size, device=self.fc1.weight.device)
+        self.memory = (h, h.clone())
+
+    @torch.inference_mode()
+    def forget(self, env_index):
+        for m in self.memory:
+            m[:, env_index] = 0.0
+
+    def step(self, x):
+        """pi(.|s_1..s_t) for one step of every env, carrying the memory forward."""
+        logits, self.memory = self.logits(x.unsqueeze(0), self.memory)
+        return Categorical(logits=logits.squeeze(0))
+
+    def sample(self, x, rng):
+        return sample_categorical(self.step(x).probs.cpu().numpy(), rng)
+
+    def greedy(self, x):
+        return self.step(x).mode
 
 
 class ValueNetwork(nn.Module):
@@ -248,9 +327,9 @@ class ValueNetwork(nn.Module):
     worse than usual from that state.
     """
 
-    def __init__(self, state_dim, hidden_dim=128, obs_low=None, obs_high=None):
+    def __init__(self, state_dim, hidden_dim=128, obs_low=None, obs_high=None, hide_velocity=False):
         super().__init__()
-        self.scale = make_scaler(state_dim, obs_low, obs_high)
+        self.scale = make_scaler(state_dim, obs_low, obs_high, hide_velocity)
         self.fc1 = nn.Linear(state_dim, hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, hidden_dim)
         self.fc3 = nn.Linear(hidden_dim, 1)
@@ -329,21 +408,29 @@ class EpisodeRecorder:
         )
 
 
-def reinforce_loss(policy_network, observations, actions, advantages, entropy_coef):
+def reinforce_loss(policy_network, observations, actions, advantages, entropy_coef, lengths=None):
     """The loss whose gradient is minus the REINFORCE estimate (3.3.1), and the mean entropy.
 
     loss = -mean_t[ log pi(a_t|s_t) * A_t ] - beta * H,  with  H = -sum_a pi(a|s) log pi(a|s)
     """
-    pi = policy_network.distribution(observations)
+    pi = policy_network.distribution(observations, lengths)
     log_prob = pi.log_prob(actions)            # log pi(a_t|s_t)
     entropy = pi.entropy().mean()
     return -(log_prob * advantages).mean() - entropy_coef * entropy, entropy
 
 
-def chunks(n, device):
-    """Index ranges of at most UPDATE_CHUNK steps covering 0..n-1, each with its share of n."""
-    for chunk in torch.split(torch.arange(n, device=device), UPDATE_CHUNK):
-        yield chunk, len(chunk) / n
+def chunks(lengths, device):
+    """The steps of whole episodes laid end to end, in groups of at most UPDATE_CHUNK steps (a
+    longer episode is a group of its own): each group's indices, its episodes' lengths, and its
+    share of all the steps (the weights that make the groups' mean losses add up to the batch's)."""
+    n, start, group = sum(lengths), 0, []
+    for length in [*lengths, None]:
+        if group and (length is None or sum(group) + length > UPDATE_CHUNK):
+            size = sum(group)
+            yield torch.arange(start, start + size, device=device), group, size / n
+            start, group = start + size, []
+        if length is not None:
+            group.append(length)
 
 
 class REINFORCE:
@@ -386,6 +473,7 @@ class REINFORCE:
         self.observations = np.stack(
             [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(self.envs)])
         self.recorders = [self.new_recorder() for _ in self.envs]
+        self.policy_network.start(len(self.envs))
 
     def new_recorder(self):
         return EpisodeRecorder(self.updates, self.continuous)
@@ -422,6 +510,7 @@ class REINFORCE:
                     finished.append(recorder.finish(terminated, next_observation, self.state_dim))
                     finished_steps += len(recorder.actions)
                     self.recorders[i] = self.new_recorder()
+                    self.policy_network.forget(i)   # a recurrent policy's memory of env i
                     next_observation, _ = env.reset()
                 self.observations[i] = next_observation
             self.env_steps += len(self.envs)
@@ -441,7 +530,7 @@ class REINFORCE:
 
         self.optimizer.zero_grad()
         self.value_optimizer.zero_grad()
-        baseline = self.fit_baseline(observations, returns)
+        baseline = self.fit_baseline(observations, returns, self.lengths(episodes))
         advantages = self.compute_advantages(returns, baseline)
         if self.config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
             # Every episode was cut before the goal: the returns differ only by noise, which
@@ -453,10 +542,10 @@ class REINFORCE:
         # We recompute log pi(a_t|s_t) here in chunks: memory no longer grows with episode length,
         # and the gradients add up to those of the whole batch.
         entropy, loss = 0.0, 0.0
-        for chunk, weight in chunks(len(returns), self.device):
+        for chunk, lengths, weight in chunks(self.lengths(episodes), self.device):
             policy_loss, chunk_entropy = reinforce_loss(self.policy_network, observations[chunk],
                                                         actions[chunk], advantages[chunk],
-                                                        self.config['ENTROPY_COEF'])
+                                                        self.config['ENTROPY_COEF'], lengths)
             (policy_loss * weight).backward()
             entropy += chunk_entropy.item() * weight
             loss += policy_loss.item() * weight
@@ -504,12 +593,16 @@ class REINFORCE:
                 values[i] = value
         return values
 
-    def fit_baseline(self, observations, returns):
+    @staticmethod
+    def lengths(episodes):
+        return [len(e.rewards) for e in episodes]
+
+    def fit_baseline(self, observations, returns, lengths):
         """b(s_t) = V(s_t) * RETURN_SCALE for every step (zero without a baseline), and the
         gradient of the least-squares loss mean_t (V(s_t) - G_t / RETURN_SCALE)^2."""
         baseline = torch.zeros_like(returns)
         if self.config['BASELINE']:
-            for chunk, weight in chunks(len(returns), self.device):
+            for chunk, _, weight in chunks(lengths, self.device):
                 value = self.value_network(observations[chunk])
                 value_loss = ((value - returns[chunk] / self.config['RETURN_SCALE']) ** 2).mean()
                 self.check_finite('value loss', value_loss.item())
@@ -638,7 +731,8 @@ class REINFORCE:
             'policy_class': type(self.policy_network).__name__,
             'network': {'state_dim': self.state_dim,
                         'action_dim': action_dim(self.envs[0].action_space),
-                        'hidden_dim': self.config['HIDDEN_DIM']},
+                        'hidden_dim': self.config['HIDDEN_DIM'],
+                        'hide_velocity': self.config['HIDE_VELOCITY']},
             'config': plain_config(self.config),
         }
 
@@ -686,7 +780,7 @@ def progress_line(record, episodes, steps_per_second, stats):
 def greedy_actions(policy_network, observations, device):
     """The mode of pi(.|s): the most probable action, or the Gaussian's mean."""
     states = torch.as_tensor(observations, dtype=torch.float32, device=device)
-    return policy_network.distribution(states).mode.cpu().numpy()
+    return policy_network.greedy(states).cpu().numpy()
 
 
 def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu', pass_mark=None):
@@ -703,11 +797,13 @@ def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'
     returns = [0.0] * n_episodes
     reached_goal = [False] * n_episodes
     running = list(range(n_episodes))     # the envs whose episode has not ended
+    policy_network.start(n_episodes)
     while running and (pass_mark is None or np.mean(returns) >= pass_mark):
-        actions = greedy_actions(policy_network, observations[running], device).tolist()
+        # every env's row, so that a recurrent policy's memory rows stay those of its envs
+        actions = greedy_actions(policy_network, observations, device).tolist()
         still_running = []
-        for i, action in zip(running, actions):
-            observations[i], reward, terminated, truncated, _ = envs[i].step(action)
+        for i in running:
+            observations[i], reward, terminated, truncated, _ = envs[i].step(actions[i])
             returns[i] += reward
             if terminated or truncated:
                 reached_goal[i] = terminated
@@ -735,6 +831,7 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
     os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')
     env = make_env(env_id, render_mode='rgb_array')
     observation, _ = env.reset(seed=seed)
+    policy_network.start(1)
     frames = [env.render()]
     done = False
     while not done:
@@ -758,6 +855,7 @@ def show_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'):
     env = make_env(env_id, render_mode='human')
     for k in range(n_episodes):
         observation, _ = env.reset(seed=first_seed + k)
+        policy_network.start(1)
         done, total = False, 0.0
         while not done:
             action = greedy_actions(policy_network, observation[None], device)[0]
@@ -1162,6 +1260,9 @@ def check_config(config):
     require(not config['EVAL_GIVE_UP'] or config['ENV_ID'] == 'MountainCar-v0',
             "EVAL_GIVE_UP=True needs MountainCar-v0, where every reward is -1; use EVAL_GIVE_UP=False")
     require(config['INIT_STD'] > 0, f"INIT_STD={config['INIT_STD']}: must be > 0")
+    require(config['POLICY'] in POLICIES, f"POLICY={config['POLICY']}: use one of {', '.join(POLICIES)}")
+    require(config['POLICY'] == 'mlp' or config['ENV_ID'] == 'MountainCar-v0',
+            f"POLICY={config['POLICY']}: written for MountainCar-v0's discrete actions; use POLICY=mlp")
     check_seed_ranges(config)
 
 
@@ -1255,12 +1356,17 @@ def action_dim(action_space):
 def build_networks(config, env, device):
     state_dim = env.observation_space.shape[0]
     bounds = (env.observation_space.low, env.observation_space.high) if config['SCALE_OBS'] else (None, None)
+    hide = config['HIDE_VELOCITY']
     if isinstance(env.action_space, gym.spaces.Box):
         policy = ContinuousPolicyNetwork(state_dim, env.action_space.shape[0], config['HIDDEN_DIM'],
-                                         *bounds, init_std=config['INIT_STD'])
+                                         *bounds, init_std=config['INIT_STD'], hide_velocity=hide)
+    elif config['POLICY'] == 'lstm':
+        policy = RNNPolicyNetwork(state_dim, int(env.action_space.n), config['HIDDEN_DIM'], *bounds,
+                                  hide_velocity=hide)
     else:
-        policy = PolicyNetwork(state_dim, int(env.action_space.n), config['HIDDEN_DIM'], *bounds)
-    value = ValueNetwork(state_dim, config['HIDDEN_DIM'], *bounds)
+        policy = PolicyNetwork(state_dim, int(env.action_space.n), config['HIDDEN_DIM'], *bounds,
+                               hide_velocity=hide)
+    value = ValueNetwork(state_dim, config['HIDDEN_DIM'], *bounds, hide_velocity=hide)
     return policy.to(device), value.to(device)
 
 
@@ -1337,7 +1443,7 @@ def read_checkpoint(path):
     return checkpoint
 
 
-POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyNetwork)}
+POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyNetwork, RNNPolicyNetwork)}
 
 
 def load_policy(path):

@@ -16,7 +16,7 @@ import main  # noqa: E402
 from time_to_solve import HELDOUT_EPISODES, HELDOUT_SEED  # noqa: E402
 
 
-class PushWithVelocity(torch.nn.Module):
+class PushWithVelocity(main.Policy):
     def __init__(self, continuous):
         super().__init__()
         self.continuous = continuous

@@ -165,7 +165,7 @@ def test_advantages_subtract_the_baseline_and_normalize(tiny):
     returns = -torch.arange(64, dtype=torch.float32)
     with torch.no_grad():
         values = trainer.value_network(observations)
-    baseline = trainer.fit_baseline(observations, returns)
+    baseline = trainer.fit_baseline(observations, returns, [64])
     torch.testing.assert_close(baseline, values * config['RETURN_SCALE'])
     # the value gradient is that of mean (V - G / scale)^2
     want = torch.autograd.grad(((trainer.value_network(observations) - returns / config['RETURN_SCALE']) ** 2).mean(),
@@ -175,7 +175,7 @@ def test_advantages_subtract_the_baseline_and_normalize(tiny):
     got = trainer.compute_advantages(returns, baseline)
     np.testing.assert_allclose(got, (raw - raw.mean()) / (raw.std() + 1e-8), rtol=1e-4, atol=1e-5)
     trainer.config = {**config, 'BASELINE': False, 'NORMALIZE_ADVANTAGES': False}
-    no_baseline = trainer.fit_baseline(observations, returns)
+    no_baseline = trainer.fit_baseline(observations, returns, [64])
     assert torch.equal(no_baseline, torch.zeros(64))
     assert torch.equal(trainer.compute_advantages(returns, no_baseline), returns)
 
@@ -245,9 +245,9 @@ def test_a_batch_without_a_success_trains_only_the_entropy(tiny, monkeypatch, gu
     seen = []
     loss = main.reinforce_loss
 
-    def spy(policy_network, observations, actions, advantages, entropy_coef):
+    def spy(policy_network, observations, actions, advantages, entropy_coef, lengths):
         seen.append(advantages.clone())
-        return loss(policy_network, observations, actions, advantages, entropy_coef)
+        return loss(policy_network, observations, actions, advantages, entropy_coef, lengths)
     monkeypatch.setattr(main, 'reinforce_loss', spy)
     trainer = main.build_trainer(main.parse_flags([*tiny, f'SUCCESS_GUARD={guard}']), torch.device('cpu'))
     rng = np.random.default_rng(0)

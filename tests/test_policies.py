@@ -86,3 +86,69 @@ def test_env_defaults_apply_unless_the_flag_is_given():
     assert main.parse_flags([])['STOP_RETURN'] == -105.0
     with pytest.raises(main.UsageError, match='EVAL_GIVE_UP=True needs MountainCar-v0'):
         main.parse_flags(['ENV_ID=MountainCarContinuous-v0', 'EVAL_GIVE_UP=True'])
+
+
+def lstm(hide_velocity=False):
+    torch.manual_seed(0)
+    return main.RNNPolicyNetwork(2, 3, 16, np.array([-1.2, -0.07]), np.array([0.6, 0.07]),
+                                 hide_velocity=hide_velocity)
+
+
+def test_the_lstm_memory_carries_across_steps_and_is_forgotten_between_episodes():
+    policy = lstm()
+    x = torch.tensor([[-0.5, 0.01], [0.2, -0.02]])
+    with torch.no_grad():
+        policy.start(2)
+        first = policy.step(x).probs
+        second = policy.step(x).probs            # the same states, a different past
+        assert not torch.allclose(first, second)
+        policy.forget(0)                         # env 0 starts a new episode, env 1 goes on
+        third = policy.step(x).probs
+        torch.testing.assert_close(third[0], first[0])
+        assert not torch.allclose(third[1], second[1])
+
+
+def test_the_update_sees_each_episode_as_the_collection_did():
+    policy = lstm()
+    rng = np.random.default_rng(0)
+    episodes = [torch.tensor(rng.uniform(-1, 0.5, (n, 2)), dtype=torch.float32) for n in (3, 5)]
+    with torch.no_grad():
+        stepped = []
+        for e in episodes:                      # one env, stepped as collect_episodes does
+            policy.start(1)
+            stepped += [policy.step(s.unsqueeze(0)).probs[0] for s in e]
+        laid_end_to_end = policy.distribution(torch.cat(episodes), [3, 5]).probs
+    torch.testing.assert_close(laid_end_to_end, torch.stack(stepped))
+
+
+@pytest.mark.parametrize('make', [lambda: main.PolicyNetwork(2, 3, 16, hide_velocity=True),
+                                  lambda: lstm(hide_velocity=True)], ids=['mlp', 'lstm'])
+def test_a_hidden_velocity_changes_nothing_the_network_computes(make):
+    policy = make()
+    x = torch.tensor([[-0.5, 0.05], [0.2, -0.05]])
+    y = x.clone()
+    y[:, 1] = -y[:, 1]
+    with torch.no_grad():
+        torch.testing.assert_close(policy.distribution(x, [2]).probs, policy.distribution(y, [2]).probs)
+
+
+def test_the_lstm_loss_reaches_every_parameter():
+    policy = lstm()
+    states = torch.randn(12, 2) * 0.5
+    loss, _ = main.reinforce_loss(policy, states, torch.randint(0, 3, (12,)), torch.randn(12),
+                                  0.01, [5, 7])
+    loss.backward()
+    for name, p in policy.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_an_lstm_run_with_hidden_velocity_end_to_end(tiny, tmp_path):
+    model = tmp_path / 'model.pth'
+    result = run_main([*tiny, 'POLICY=lstm', 'HIDE_VELOCITY=True', f'MODEL_PATH={model}',
+                       'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    policy = main.load_policy(str(model))
+    assert isinstance(policy, main.RNNPolicyNetwork) and policy.scale.keep.tolist() == [1.0, 0.0]
+    result = run_main(['TRAIN=False', f'MODEL_PATH={model}', 'SAVE_VIDEO=False',
+                       'EVAL_EPISODES=3'], tmp_path)
+    assert result.returncode == 0 and 'RNNPolicyNetwork on MountainCar-v0' in result.stdout

@@ -271,7 +271,7 @@ def test_a_failed_write_keeps_the_old_file(tmp_path):
     assert os.listdir(tmp_path) == ['model.pth']
 
 
-class PushWithVelocity(torch.nn.Module):
+class PushWithVelocity(main.Policy):
     """A fixed policy that scores about -120: push in the direction the car is moving."""
 
     def forward(self, x):
