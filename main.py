@@ -1366,7 +1366,9 @@ def build_networks(config, env, device):
     else:
         policy = PolicyNetwork(state_dim, int(env.action_space.n), config['HIDDEN_DIM'], *bounds,
                                hide_velocity=hide)
-    value = ValueNetwork(state_dim, config['HIDDEN_DIM'], *bounds, hide_velocity=hide)
+    # The baseline sees the whole state even with HIDE_VELOCITY: any b(s_t) that does not depend
+    # on a_t leaves the gradient unbiased, and it is used in training only, never to act.
+    value = ValueNetwork(state_dim, config['HIDDEN_DIM'], *bounds)
     return policy.to(device), value.to(device)
 
 
