@@ -1288,6 +1288,15 @@ def check_seed_ranges(config):
                                  f"choose values whose ranges are apart")
 
 
+def has_display():
+    """Whether a window can open: pygame on Linux needs an X or Wayland display."""
+    if os.environ.get('SDL_VIDEODRIVER') in ('dummy', 'offscreen'):
+        return False
+    if sys.platform.startswith('linux'):
+        return bool(os.environ.get('DISPLAY') or os.environ.get('WAYLAND_DISPLAY'))
+    return True
+
+
 def help_text():
     comments = flag_comments()
     lines = ["usage: python main.py [NAME=value ...]", "",
@@ -1512,6 +1521,9 @@ def run(config):
     """Does what the flags ask, and returns a summary dict (the benchmarks read it)."""
     device, why = choose_device(config['DEVICE'])
     print(f"Device: {device} ({why})")
+    if config['RENDER_MODE'] == 'human' and not has_display():
+        raise UsageError("RENDER_MODE=human: no display here (no DISPLAY or WAYLAND_DISPLAY, or "
+                         "SDL_VIDEODRIVER=dummy); use RENDER_MODE=None and watch the video at VIDEO_PATH")
     # Check the files this run will read before doing any work.
     if (not config['TRAIN'] and not config['FINETUNE']) or config['RESUME']:
         read_checkpoint(config['MODEL_PATH'])
@@ -1567,7 +1579,25 @@ def run(config):
         frames = record_video(policy, config['ENV_ID'], config['VIDEO_PATH'], config['TEST_SEED'], device)
         summary['video_frames'] = frames
         print(f"Saved video of one greedy episode ({frames} frames) to {config['VIDEO_PATH']}")
+    print_summary(config, summary, type(policy).__name__, verdict, threshold)
     return summary
+
+
+def print_summary(config, summary, policy_name, verdict, threshold):
+    """The run in a few lines: what was trained, how long, how well, and the files written."""
+    defaults = default_config()
+    changed = [f"{k}={v}" for k, v in config.items() if k in defaults and v != defaults[k]]
+    files = [config[k] for k, on in (('MODEL_PATH', config['TRAIN'] and config['SAVE_MODEL']),
+                                     ('VIDEO_PATH', config['SAVE_VIDEO'])) if on]
+    result = summary['evaluation']
+    print("Summary:")
+    print(f"  {'trained' if config['TRAIN'] else 'evaluated'} {policy_name} on {config['ENV_ID']}; "
+          f"flags changed: {', '.join(changed) or 'none'}")
+    if config['TRAIN']:
+        print(f"  {summary['env_steps']:,} env steps in {summary['train_seconds']:.0f} s of training")
+    print(f"  greedy mean return {result['mean']:.2f} over {len(result['returns'])} test episodes: "
+          f"{verdict} the threshold of {threshold:g}")
+    print(f"  files written: {', '.join(files) or 'none'}")
 
 
 def main(argv=None):

@@ -1,6 +1,8 @@
 """The flag parser: NAME=value typed by the default, --help, and refusals with exit status 2."""
 import os
 import re
+import subprocess
+import sys
 
 import pytest
 
@@ -102,3 +104,12 @@ def test_overlapping_seed_ranges_are_refused(flags, names):
 def test_the_default_seed_ranges_are_apart():
     for seed in (0, 4, 100, 999):   # 100: the study's first training seed, allowed
         main.parse_flags([f'SEED={seed}'])
+
+
+def test_render_mode_human_without_a_display_is_refused_before_any_work(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ('DISPLAY', 'WAYLAND_DISPLAY')}
+    result = subprocess.run([sys.executable, os.path.join(ROOT, 'main.py'), 'RENDER_MODE=human'],
+                            cwd=tmp_path, capture_output=True, text=True, env=env, timeout=120)
+    assert result.returncode == 2
+    assert result.stderr.startswith('main.py: error: RENDER_MODE=human: no display here')
+    assert len(result.stderr.strip().splitlines()) == 1 and os.listdir(tmp_path) == []

@@ -295,3 +295,15 @@ def test_an_evaluation_gives_up_only_when_it_cannot_pass(pass_mark):
     else:   # the returns so far bound the final ones from above
         assert early['mean'] < pass_mark and early['mean'] >= full['mean']
         assert all(a >= b for a, b in zip(early['returns'], full['returns']))
+
+
+def test_a_run_ends_with_a_summary(tiny, tmp_path):
+    result = run_main([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    summary = result.stdout.split('Summary:\n')[1].splitlines()
+    assert summary[0].startswith('  trained PolicyNetwork on MountainCar-v0; flags changed: ')
+    assert 'TRAIN_TIME_LIMIT=300' in summary[0] and 'SAVE_VIDEO=False' in summary[0]
+    assert summary[1].endswith('s of training') and 'env steps in' in summary[1]
+    assert 'test episodes: does NOT meet the threshold of -110' in summary[2] or \
+        'test episodes: meets the threshold of -110' in summary[2]
+    assert summary[3] == f'  files written: {tmp_path}/m.pth'
