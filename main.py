@@ -228,7 +228,9 @@ class PolicyNetwork(Policy):
         """pi(.|s) as a torch distribution: REINFORCE uses its log_prob and entropy, and the
         greedy evaluation its mode (here the most probable action). lengths (of the episodes
         that x lays end to end) matter to a recurrent policy only."""
-        return Categorical(logits=self.logits(x))
+        # validate_args=False: NaN logits (a diverged update) reach the loss, where check_finite
+        # stops the run with the step and the cure, rather than a ValueError from in here
+        return Categorical(logits=self.logits(x), validate_args=False)
 
     def sample(self, x, rng):
         """a ~ pi(.|s) for a batch of states, as a numpy array: the collection loop's one call."""
@@ -259,7 +261,8 @@ class ContinuousPolicyNetwork(Policy):
 
     def distribution(self, x, lengths=None):
         # Independent(..., 1): an action vector's log-probability is the sum over its dimensions
-        return Independent(Normal(self.mean(x), self.log_std.exp()), 1)
+        return Independent(Normal(self.mean(x), self.log_std.exp(), validate_args=False), 1,
+                           validate_args=False)
 
     def sample(self, x, rng):
         mean = self.mean(x).cpu().numpy()
@@ -294,7 +297,7 @@ class RNNPolicyNetwork(Policy):
         lengths = [len(x)] if lengths is None else lengths
         episodes = torch.split(x, lengths)       # each from an empty memory, step by step
         return Categorical(logits=torch.cat([self.logits(e.unsqueeze(1))[0].squeeze(1)
-                                             for e in episodes]))
+                                             for e in episodes]), validate_args=False)
 
     @torch.inference_mode()
     def start(self, n_envs):
@@ -309,7 +312,7 @@ class RNNPolicyNetwork(Policy):
     def step(self, x):
         """pi(.|s_1..s_t) for one step of every env, carrying the memory forward."""
         logits, self.memory = self.logits(x.unsqueeze(0), self.memory)
-        return Categorical(logits=logits.squeeze(0))
+        return Categorical(logits=logits.squeeze(0), validate_args=False)
 
     def sample(self, x, rng):
         return sample_categorical(self.step(x).probs.cpu().numpy(), rng)

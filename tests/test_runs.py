@@ -307,3 +307,16 @@ def test_a_run_ends_with_a_summary(tiny, tmp_path):
     assert 'test episodes: does NOT meet the threshold of -110' in summary[2] or \
         'test episodes: meets the threshold of -110' in summary[2]
     assert summary[3] == f'  files written: {tmp_path}/m.pth'
+
+
+def test_a_diverging_run_stops_with_one_line_and_keeps_a_finite_checkpoint(tiny, tmp_path):
+    model = tmp_path / 'm.pth'
+    assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
+    result = run_main([*tiny, 'RESUME=True', 'TRAINING_EPISODES=60', 'LEARNING_RATE=1e30',
+                       f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 3
+    assert result.stderr.startswith('main.py: error: training diverged at env step ')
+    assert 'LEARNING_RATE' in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    checkpoint = torch.load(model, weights_only=True)
+    assert all(torch.isfinite(w).all() for w in checkpoint['model'].values())
+    assert all(torch.isfinite(w).all() for w in checkpoint['training_model'].values())
