@@ -21,6 +21,7 @@ import os
 import pickle
 import random
 import re
+import shutil
 import signal
 import sys
 import threading
@@ -1396,6 +1397,19 @@ def build_trainer(config, device):
     return REINFORCE(envs, policy, value, config, device)
 
 
+def check_writable(flag, path):
+    """Refuses a path whose folder cannot be made or written, or a disk nearly full, without
+    creating anything (atomic_write makes the folder when it first writes)."""
+    folder = existing = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not (os.path.isdir(existing) and os.access(existing, os.W_OK | os.X_OK)):
+        raise UsageError(f"{flag}={path}: cannot write in {folder} ({existing} is not a writable "
+                         f"folder); choose another path")
+    if shutil.disk_usage(existing).free < 16 * 2 ** 20:
+        raise UsageError(f"{flag}={path}: the disk of {existing} has less than 16 MiB free")
+
+
 def atomic_write(path, write, by_name=False):
     """Writes path through a temporary file in the same folder, then renames it into place:
     a failed write never leaves a half-written file, nor harms the old one. Ctrl-C waits until
@@ -1532,6 +1546,11 @@ def run(config):
         read_checkpoint(config['MODEL_PATH'])
     if config['LOAD_PARAMS'] and not config['FINETUNE']:
         load_params(config['PARAMS_PATH'], config)
+    # ... and that the files it will write can be written, before hours of training.
+    for flag, writes in (('MODEL_PATH', config['TRAIN'] and config['SAVE_MODEL']),
+                         ('VIDEO_PATH', config['SAVE_VIDEO']), ('PARAMS_PATH', config['FINETUNE'])):
+        if writes:
+            check_writable(flag, config[flag])
 
     tuned = None
     if config['FINETUNE']:

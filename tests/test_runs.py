@@ -320,3 +320,12 @@ def test_a_diverging_run_stops_with_one_line_and_keeps_a_finite_checkpoint(tiny,
     checkpoint = torch.load(model, weights_only=True)
     assert all(torch.isfinite(w).all() for w in checkpoint['model'].values())
     assert all(torch.isfinite(w).all() for w in checkpoint['training_model'].values())
+
+
+@pytest.mark.parametrize('flag', ['MODEL_PATH', 'VIDEO_PATH'])
+def test_an_unwritable_output_folder_is_refused_before_any_work(tiny, tmp_path, flag):
+    (tmp_path / 'a_file').write_text('not a folder')
+    result = run_main([*tiny, f'{flag}={tmp_path}/a_file/out.bin'], tmp_path)
+    assert result.returncode == 2 and result.stderr.startswith(f'main.py: error: {flag}=')
+    assert 'cannot write in' in result.stderr and 'Training on' not in result.stdout
+    assert sorted(os.listdir(tmp_path)) == ['a_file']
