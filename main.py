@@ -238,27 +238,24 @@ class PolicyNetwork(Policy):
         return sample_categorical(self(x).cpu().numpy(), rng)
 
 
-class ContinuousPolicyNetwork(Policy):
+class ContinuousPolicyNetwork(PolicyNetwork):
     """3.1.2: the Gaussian policy of 2.1.1, for continuous actions (MountainCarContinuous-v0):
-    pi(a|s) = N(a; mu(s; theta), sigma^2), mu from the same 3-layer MLP, log sigma one learned
-    number per action dimension (it does not depend on s). The env receives a clipped to its
-    bounds (the ClipAction wrapper); the log-probability is of the sample a itself."""
+    pi(a|s) = N(a; mu(s; theta), sigma^2), mu from PolicyNetwork's 3-layer MLP (its output is
+    the mean here, not scores), log sigma one learned number per action dimension (it does not
+    depend on s). The env receives a clipped to its bounds (the ClipAction wrapper); the
+    log-probability is of the sample a itself."""
 
     def __init__(self, state_dim, action_dim, hidden_dim=128, obs_low=None, obs_high=None,
                  init_std=1.0, hide_velocity=False):
-        super().__init__()
-        self.scale = make_scaler(state_dim, obs_low, obs_high, hide_velocity)
-        self.fc1 = nn.Linear(state_dim, hidden_dim)
-        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
-        self.fc3 = nn.Linear(hidden_dim, action_dim)
-        self.apply(init_weights)
+        super().__init__(state_dim, action_dim, hidden_dim, obs_low, obs_high, hide_velocity)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(np.log(init_std))))
 
     def mean(self, x):
-        """mu(s; theta)"""
-        x = torch.relu(self.fc1(self.scale(x)))
-        x = torch.relu(self.fc2(x))
-        return self.fc3(x)
+        """mu(s; theta): the MLP's output"""
+        return self.logits(x)
+
+    def forward(self, x):
+        return self.mean(x)
 
     def distribution(self, x, lengths=None):
         # Independent(..., 1): an action vector's log-probability is the sum over its dimensions
@@ -331,9 +328,9 @@ class ValueNetwork(nn.Module):
     worse than usual from that state.
     """
 
-    def __init__(self, state_dim, hidden_dim=128, obs_low=None, obs_high=None, hide_velocity=False):
+    def __init__(self, state_dim, hidden_dim=128, obs_low=None, obs_high=None):
         super().__init__()
-        self.scale = make_scaler(state_dim, obs_low, obs_high, hide_velocity)
+        self.scale = make_scaler(state_dim, obs_low, obs_high)
         self.fc1 = nn.Linear(state_dim, hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, hidden_dim)
         self.fc3 = nn.Linear(hidden_dim, 1)
@@ -427,14 +424,16 @@ def chunks(lengths, device):
     """The steps of whole episodes laid end to end, in groups of at most UPDATE_CHUNK steps (a
     longer episode is a group of its own): each group's indices, its episodes' lengths, and its
     share of all the steps (the weights that make the groups' mean losses add up to the batch's)."""
-    n, start, group = sum(lengths), 0, []
-    for length in [*lengths, None]:
-        if group and (length is None or sum(group) + length > UPDATE_CHUNK):
-            size = sum(group)
-            yield torch.arange(start, start + size, device=device), group, size / n
-            start, group = start + size, []
-        if length is not None:
-            group.append(length)
+    groups = [[]]
+    for length in lengths:
+        if groups[-1] and sum(groups[-1]) + length > UPDATE_CHUNK:
+            groups.append([])
+        groups[-1].append(length)
+    n, start = sum(lengths), 0
+    for group in groups:
+        size = sum(group)
+        yield torch.arange(start, start + size, device=device), group, size / n
+        start += size
 
 
 class REINFORCE:
@@ -534,7 +533,8 @@ class REINFORCE:
 
         self.optimizer.zero_grad()
         self.value_optimizer.zero_grad()
-        baseline = self.fit_baseline(observations, returns, self.lengths(episodes))
+        lengths = [len(e.rewards) for e in episodes]
+        baseline = self.fit_baseline(observations, returns, lengths)
         advantages = self.compute_advantages(returns, baseline)
         if self.config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
             # Every episode was cut before the goal: the returns differ only by noise, which
@@ -546,10 +546,10 @@ class REINFORCE:
         # We recompute log pi(a_t|s_t) here in chunks: memory no longer grows with episode length,
         # and the gradients add up to those of the whole batch.
         entropy, loss = 0.0, 0.0
-        for chunk, lengths, weight in chunks(self.lengths(episodes), self.device):
+        for chunk, chunk_lengths, weight in chunks(lengths, self.device):
             policy_loss, chunk_entropy = reinforce_loss(self.policy_network, observations[chunk],
                                                         actions[chunk], advantages[chunk],
-                                                        self.config['ENTROPY_COEF'], lengths)
+                                                        self.config['ENTROPY_COEF'], chunk_lengths)
             (policy_loss * weight).backward()
             entropy += chunk_entropy.item() * weight
             loss += policy_loss.item() * weight
@@ -596,10 +596,6 @@ class REINFORCE:
             for i, value in zip(cut, v.tolist()):
                 values[i] = value
         return values
-
-    @staticmethod
-    def lengths(episodes):
-        return [len(e.rewards) for e in episodes]
 
     def fit_baseline(self, observations, returns, lengths):
         """b(s_t) = V(s_t) * RETURN_SCALE for every step (zero without a baseline), and the
@@ -918,7 +914,7 @@ class Optimizer:
 
     def suggest_flags(self, trial):
         """The tuned flags' values for this trial."""
-        # suggest_float(..., log=True): the article's suggest_loguniform and suggest_uniform are gone.
+        # suggest_float(..., log=True): the article's log-uniform and uniform calls are deprecated.
         return {name: trial.suggest_categorical(name, space) if isinstance(space, list)
                 else trial.suggest_float(name, *space, log=True)
                 for name, space in self.SEARCH_SPACE.items()}
@@ -1369,16 +1365,14 @@ def action_dim(action_space):
 def build_networks(config, env, device):
     state_dim = env.observation_space.shape[0]
     bounds = (env.observation_space.low, env.observation_space.high) if config['SCALE_OBS'] else (None, None)
+    shape = (state_dim, action_dim(env.action_space), config['HIDDEN_DIM'], *bounds)
     hide = config['HIDE_VELOCITY']
     if isinstance(env.action_space, gym.spaces.Box):
-        policy = ContinuousPolicyNetwork(state_dim, env.action_space.shape[0], config['HIDDEN_DIM'],
-                                         *bounds, init_std=config['INIT_STD'], hide_velocity=hide)
+        policy = ContinuousPolicyNetwork(*shape, init_std=config['INIT_STD'], hide_velocity=hide)
     elif config['POLICY'] == 'lstm':
-        policy = RNNPolicyNetwork(state_dim, int(env.action_space.n), config['HIDDEN_DIM'], *bounds,
-                                  hide_velocity=hide)
+        policy = RNNPolicyNetwork(*shape, hide_velocity=hide)
     else:
-        policy = PolicyNetwork(state_dim, int(env.action_space.n), config['HIDDEN_DIM'], *bounds,
-                               hide_velocity=hide)
+        policy = PolicyNetwork(*shape, hide_velocity=hide)
     # The baseline sees the whole state even with HIDE_VELOCITY: any b(s_t) that does not depend
     # on a_t leaves the gradient unbiased, and it is used in training only, never to act.
     value = ValueNetwork(state_dim, config['HIDDEN_DIM'], *bounds)
@@ -1477,7 +1471,10 @@ POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyN
 def load_policy(path):
     """The policy network saved at path (whichever class was trained), in eval mode, on the CPU;
     it takes raw observations."""
-    checkpoint = read_checkpoint(path)
+    return policy_from_checkpoint(read_checkpoint(path), path)
+
+
+def policy_from_checkpoint(checkpoint, path):
     name = checkpoint.get('policy_class', 'PolicyNetwork')
     if name not in POLICY_CLASSES:
         raise UsageError(f"MODEL_PATH={path}: an unknown policy network {name!r}")
@@ -1547,10 +1544,8 @@ def run(config):
     if config['LOAD_PARAMS'] and not config['FINETUNE']:
         load_params(config['PARAMS_PATH'], config)
     # ... and that the files it will write can be written, before hours of training.
-    for flag, writes in (('MODEL_PATH', config['TRAIN'] and config['SAVE_MODEL']),
-                         ('VIDEO_PATH', config['SAVE_VIDEO']), ('PARAMS_PATH', config['FINETUNE'])):
-        if writes:
-            check_writable(flag, config[flag])
+    for flag in files_written(config):
+        check_writable(flag, config[flag])
 
     tuned = None
     if config['FINETUNE']:
@@ -1581,9 +1576,10 @@ def run(config):
             print(f"Saved model to {config['MODEL_PATH']}")
         policy = trainer.average_policy.eval()
     else:
-        policy = load_policy(config['MODEL_PATH']).to(device)
+        checkpoint = read_checkpoint(config['MODEL_PATH'])
+        policy = policy_from_checkpoint(checkpoint, config['MODEL_PATH']).to(device)
         # evaluated on the env it was trained on, whatever ENV_ID says now
-        trained_on = read_checkpoint(config['MODEL_PATH'])['config'].get('ENV_ID', config['ENV_ID'])
+        trained_on = checkpoint['config'].get('ENV_ID', config['ENV_ID'])
         config = {**config, 'ENV_ID': trained_on}
         print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {trained_on})")
 
@@ -1605,12 +1601,18 @@ def run(config):
     return summary
 
 
+def files_written(config):
+    """The flags naming the files this run writes (the study's own files aside)."""
+    writes = {'MODEL_PATH': config['TRAIN'] and config['SAVE_MODEL'],
+              'VIDEO_PATH': config['SAVE_VIDEO'], 'PARAMS_PATH': config['FINETUNE']}
+    return [flag for flag, on in writes.items() if on]
+
+
 def print_summary(config, summary, policy_name, verdict, threshold):
     """The run in a few lines: what was trained, how long, how well, and the files written."""
     defaults = default_config()
     changed = [f"{k}={v}" for k, v in config.items() if k in defaults and v != defaults[k]]
-    files = [config[k] for k, on in (('MODEL_PATH', config['TRAIN'] and config['SAVE_MODEL']),
-                                     ('VIDEO_PATH', config['SAVE_VIDEO'])) if on]
+    files = [config[flag] for flag in files_written(config)]
     result = summary['evaluation']
     print("Summary:")
     print(f"  {'trained' if config['TRAIN'] else 'evaluated'} {policy_name} on {config['ENV_ID']}; "
