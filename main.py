@@ -16,6 +16,8 @@ and README.md lists them all.
 import array
 import contextlib
 import copy
+import csv
+import io
 import json
 import os
 import pickle
@@ -57,12 +59,14 @@ LEARNING_RATE = 1.26e-3       # Adam learning rate of the policy network
 
 # What a real run needs
 SEED = 0                      # seeds python, numpy, torch, the action sampler and the training envs
-DEVICE = 'auto'               # 'auto' (the fastest for these small networks: cpu), 'cpu', 'cuda', 'mps'
+DEVICE = 'auto'               # 'auto' (cpu; cuda for POLICY='cnn' where there is one), 'cpu', 'cuda', 'mps'
 THREADS = 2                   # CPU threads of PyTorch in an update (a run depends on it, as on SEED)
 ENV_ID = 'MountainCar-v0'     # the Gymnasium environment
 MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=False and RESUME
 PARAMS_PATH = 'params.pkl'    # tuned hyperparameters: written by FINETUNE, read by LOAD_PARAMS
-VIDEO_PATH = 'model/video.mp4'  # where SAVE_VIDEO writes the mp4
+VIDEO_PATH = 'model/video.mp4'  # where SAVE_VIDEO writes the mp4 (a path ending in .gif: a GIF)
+LOG_PATH = 'model/training_log.csv'  # a row per update (returns, entropy, baseline fit); None: none
+CURVE_PATH = 'model/learning_curve.png'  # the learning curve, drawn from the log; None: none
 LOAD_PARAMS = False           # True: train with the tuned flags in PARAMS_PATH
 RESUME = False                # True: continue training from the checkpoint at MODEL_PATH
 EVAL_EPISODES = 100           # greedy episodes in each evaluation, on seeds never trained on
@@ -107,12 +111,16 @@ HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker
 VALIDATION_SEED = 1_000_000   # periodic evaluations during training and Optuna's objective
 TEST_SEED = 2_000_000         # the final evaluation of a run
 
-# The flags above are for MountainCar-v0. For another ENV_ID these replace them, unless given on
-# the command line. MountainCarContinuous-v0 (the Gaussian policy): its rewards are not all -1,
-# so an evaluation cannot give up early; its best policies score ~94, so stop at 93 (threshold 90).
-ENV_DEFAULTS = {
-    'MountainCarContinuous-v0': {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
+# The flags above are for the feed-forward policy on MountainCar-v0. For another ENV_ID or POLICY
+# these replace them, unless given on the command line. MountainCarContinuous-v0 (the Gaussian
+# policy): its rewards are not all -1, so an evaluation cannot give up early; its best policies
+# score ~94, so stop at 93 (threshold 90). POLICY='cnn': every step renders a frame (~3 ms), so
+# it trains for 20 minutes, and evaluates on fewer episodes.
+VARIANT_DEFAULTS = {
+    ('ENV_ID', 'MountainCarContinuous-v0'): {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
+    ('POLICY', 'cnn'): {'MAX_TRAIN_SECONDS': 1200.0, 'EVAL_EPISODES': 20},
 }
+ENV_IDS = ('MountainCar-v0', 'MountainCarContinuous-v0')
 
 # Seeds VALIDATION_SEED, VALIDATION_SEED + 1, ... up to this many: a run's evaluations draw
 # fresh ones each time (a 20M-step run uses under 100,000), and no other range may start in it.
@@ -120,10 +128,12 @@ VALIDATION_SEEDS = 1_000_000
 
 # Flags whose default is None, with the type of the value they take otherwise
 OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': float,
-                  'UPDATE_STEPS': int}
+                  'UPDATE_STEPS': int, 'LOG_PATH': str, 'CURVE_PATH': str}
 RENDER_MODES = (None, 'human')
-POLICIES = ('mlp', 'lstm')
+POLICIES = ('mlp', 'lstm', 'cnn')
 DEVICES = ('auto', 'cpu', 'cuda', 'mps')
+# POLICY='cnn' sees this many of the env's last rendered frames, stacked.
+FRAME_STACK = 2
 # Steps per forward/backward pass in an update: bounds the memory an update needs.
 UPDATE_CHUNK = 4096
 
@@ -180,7 +190,9 @@ def init_weights(m):
 class Policy(nn.Module):
     """What REINFORCE and the evaluation ask of a policy network, besides distribution() and
     sample(): start(n) before stepping n envs, forget(i) when env i starts a new episode, and
-    greedy(states). A feed-forward policy remembers nothing, so the first two do nothing."""
+    greedy(states). A feed-forward policy remembers nothing, so the first two do nothing.
+    frames: whether it sees the env's rendered frames rather than its state."""
+    frames = False
 
     def start(self, n_envs):
         pass
@@ -319,6 +331,33 @@ class RNNPolicyNetwork(Policy):
         return self.step(x).mode
 
 
+def frame_encoder(frame_shape, hidden_dim):
+    """Two convolutions and a linear layer, from a stack of frames (uint8, 0..255) to hidden_dim
+    features: the convolutions find the car and how it moved between the frames."""
+    n_frames, height, width = frame_shape
+    conv = nn.Sequential(nn.Conv2d(n_frames, 16, kernel_size=8, stride=4), nn.ReLU(),
+                         nn.Conv2d(16, 32, kernel_size=4, stride=2), nn.ReLU(), nn.Flatten())
+    n_features = conv(torch.zeros(1, *frame_shape)).shape[1]
+    return nn.Sequential(conv, nn.Linear(n_features, hidden_dim), nn.ReLU())
+
+
+class CNNPolicyNetwork(PolicyNetwork):
+    """3.1.1: pi(a|frames; theta), a convolutional network over the env's own rendered frames,
+    the last FRAME_STACK of them, gray and 8 times smaller (make_env(frames=True)): one frame
+    shows where the car is, only two show where it is going. Its distribution and sample are
+    PolicyNetwork's; only the layers before the logits differ."""
+    frames = True
+
+    def __init__(self, frame_shape, action_dim, hidden_dim=128):
+        Policy.__init__(self)    # not PolicyNetwork's layers: these
+        self.encoder = frame_encoder(frame_shape, hidden_dim)
+        self.fc = nn.Linear(hidden_dim, action_dim)
+        self.apply(init_weights)
+
+    def logits(self, x):
+        return self.fc(self.encoder(x.float() / 255))
+
+
 class ValueNetwork(nn.Module):
     """V(s; w) ~ E[G_t | s_t = s] / RETURN_SCALE: the baseline b(s) of REINFORCE with baseline.
 
@@ -340,6 +379,19 @@ class ValueNetwork(nn.Module):
         x = torch.relu(self.fc1(self.scale(x)))
         x = torch.relu(self.fc2(x))
         return self.fc3(x).squeeze(-1)
+
+
+class CNNValueNetwork(nn.Module):
+    """V(frames; w): the baseline of CNNPolicyNetwork, from the same frames, with its own weights."""
+
+    def __init__(self, frame_shape, hidden_dim=128):
+        super().__init__()
+        self.encoder = frame_encoder(frame_shape, hidden_dim)
+        self.fc = nn.Linear(hidden_dim, 1)
+        self.apply(init_weights)
+
+    def forward(self, x):
+        return self.fc(self.encoder(x.float() / 255)).squeeze(-1)
 
 
 # ==========================================================================================
@@ -368,11 +420,11 @@ def compute_discounted_rewards(rewards, gamma, final_value=0.0):
 @dataclass
 class Episode:
     """One finished episode: observations s_t, actions a_t, rewards r_t, and how it ended."""
-    observations: np.ndarray  # (T, state_dim) float32
+    observations: np.ndarray  # (T, state_dim) float32, or (T, *frame_shape) uint8 frames
     actions: np.ndarray       # (T,) int64, or (T, action_dim) float32 for continuous actions
     rewards: np.ndarray       # (T,) float32
     terminated: bool          # True: reached the goal; False: cut off by the time limit
-    final_observation: np.ndarray  # (state_dim,) s_T, the state after the last step
+    final_observation: np.ndarray  # s_T, the observation after the last step
     first_update: int         # policy updates made before its first step (its lag is counted from it)
 
 
@@ -380,27 +432,30 @@ class EpisodeRecorder:
     """The steps of one episode in progress, kept as packed float32 (no Python object per step),
     so that an episode of tens of thousands of steps costs kilobytes, not megabytes."""
 
-    def __init__(self, first_update, continuous=False):
+    def __init__(self, first_update, observation_space, continuous=False):
         self.first_update = first_update
+        self.observation_space = observation_space
         self.continuous = continuous
-        self.observations = array.array('f')
+        # a state is float32 features; a stack of frames (POLICY='cnn'), uint8 pixels
+        self.observations = array.array('B' if observation_space.dtype == np.uint8 else 'f')
         self.actions = array.array('f' if continuous else 'q')
         self.rewards = array.array('f')
         # a discrete action is one int; a continuous one, a list of floats
         self.add_action = self.actions.extend if continuous else self.actions.append
 
     def add(self, observation, action, reward):
-        self.observations.frombytes(observation.tobytes())   # the float32 features, as they are
+        self.observations.frombytes(observation.tobytes())   # the features or pixels, as they are
         self.add_action(action)
         self.rewards.append(reward)
 
-    def finish(self, terminated, final_observation, state_dim):
+    def finish(self, terminated, final_observation):
         if self.continuous:
             actions = np.frombuffer(self.actions, dtype=np.float32).reshape(len(self.rewards), -1)
         else:
             actions = np.frombuffer(self.actions, dtype=np.int64)
         return Episode(
-            observations=np.frombuffer(self.observations, dtype=np.float32).reshape(-1, state_dim),
+            observations=np.frombuffer(self.observations, dtype=self.observation_space.dtype)
+            .reshape(-1, *self.observation_space.shape),
             actions=actions,
             rewards=np.frombuffer(self.rewards, dtype=np.float32),
             terminated=terminated,
@@ -418,6 +473,14 @@ def reinforce_loss(policy_network, observations, actions, advantages, entropy_co
     log_prob = pi.log_prob(actions)            # log pi(a_t|s_t)
     entropy = pi.entropy().mean()
     return -(log_prob * advantages).mean() - entropy_coef * entropy, entropy
+
+
+def explained_variance(returns, baseline, has_baseline=True):
+    """1 - Var(G - b) / Var(G): the share of the returns' variance that the baseline explains
+    (1: all of it, 0: no better than their mean, below 0: worse)."""
+    if not has_baseline or len(returns) < 2 or returns.var() == 0:
+        return float('nan')
+    return float(1 - (returns - baseline).var() / returns.var())
 
 
 def chunks(lengths, device):
@@ -458,7 +521,6 @@ class REINFORCE:
         self.optimizer = optim.Adam(policy_network.parameters(), lr=config['LEARNING_RATE'])
         self.value_optimizer = optim.Adam(value_network.parameters(),
                                           lr=config['VALUE_LEARNING_RATE'])
-        self.state_dim = envs[0].observation_space.shape[0]
         self.continuous = isinstance(envs[0].action_space, gym.spaces.Box)
         self.episode = 0           # finished training episodes so far
         self.env_steps = 0         # training env steps so far
@@ -479,7 +541,7 @@ class REINFORCE:
         self.policy_network.start(len(self.envs))
 
     def new_recorder(self):
-        return EpisodeRecorder(self.updates, self.continuous)
+        return EpisodeRecorder(self.updates, self.envs[0].observation_space, self.continuous)
 
     @torch.inference_mode()   # no autograd bookkeeping: cheaper than no_grad on a batch of a few
     def sample_actions(self, observations):
@@ -510,7 +572,7 @@ class REINFORCE:
                 recorder.add(self.observations[i], action, reward)
                 # The article ended episodes on `terminated` only; `truncated` ends them too.
                 if terminated or truncated:
-                    finished.append(recorder.finish(terminated, next_observation, self.state_dim))
+                    finished.append(recorder.finish(terminated, next_observation))
                     finished_steps += len(recorder.actions)
                     self.recorders[i] = self.new_recorder()
                     self.policy_network.forget(i)   # a recurrent policy's memory of env i
@@ -534,7 +596,7 @@ class REINFORCE:
         self.optimizer.zero_grad()
         self.value_optimizer.zero_grad()
         lengths = [len(e.rewards) for e in episodes]
-        baseline = self.fit_baseline(observations, returns, lengths)
+        baseline, value_loss = self.fit_baseline(observations, returns, lengths)
         advantages = self.compute_advantages(returns, baseline)
         if self.config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
             # Every episode was cut before the goal: the returns differ only by noise, which
@@ -563,7 +625,8 @@ class REINFORCE:
         # The lag: how many updates older than this one the policy was that began each episode.
         lag = np.mean([self.updates - e.first_update for e in episodes])
         self.updates += 1
-        return {'entropy': entropy, 'lag': lag}
+        return {'entropy': entropy, 'lag': lag, 'value_loss': value_loss,
+                'explained_variance': explained_variance(returns, baseline, self.config['BASELINE'])}
 
     def check_finite(self, what, value):
         """Stops the run before NaN or inf weights can reach an evaluation or the checkpoint."""
@@ -599,16 +662,18 @@ class REINFORCE:
 
     def fit_baseline(self, observations, returns, lengths):
         """b(s_t) = V(s_t) * RETURN_SCALE for every step (zero without a baseline), and the
-        gradient of the least-squares loss mean_t (V(s_t) - G_t / RETURN_SCALE)^2."""
-        baseline = torch.zeros_like(returns)
+        gradient of the least-squares loss mean_t (V(s_t) - G_t / RETURN_SCALE)^2, and that loss."""
+        baseline, total_loss = torch.zeros_like(returns), float('nan')
         if self.config['BASELINE']:
+            total_loss = 0.0
             for chunk, _, weight in chunks(lengths, self.device):
                 value = self.value_network(observations[chunk])
                 value_loss = ((value - returns[chunk] / self.config['RETURN_SCALE']) ** 2).mean()
                 self.check_finite('value loss', value_loss.item())
                 (value_loss * weight).backward()
                 baseline[chunk] = value.detach() * self.config['RETURN_SCALE']
-        return baseline
+                total_loss += value_loss.item() * weight
+        return baseline, total_loss
 
     def compute_advantages(self, returns, baseline):
         advantages = returns - baseline   # A_t = G_t - b(s_t)
@@ -622,11 +687,11 @@ class REINFORCE:
     # --- the training loop ---------------------------------------------------------------
 
     def train(self, max_episodes, max_env_steps, max_seconds, save_model=True, quiet=False,
-              on_evaluation=None):
+              on_evaluation=None, log=None):
         """Collect, update, evaluate, checkpoint; stop at a budget or once STOP_RETURN is met.
 
         on_evaluation(record), if given, is called after every evaluation (the Optuna trial
-        reports to its pruner there)."""
+        reports to its pruner there); log, a TrainingLog, gets a row per update."""
         config = self.config
         start = time.perf_counter()
         next_eval = self.next_evaluation_step()
@@ -638,12 +703,15 @@ class REINFORCE:
         recent = []                 # episodes finished since the last printed line
         stats = {'entropy': float('nan'), 'lag': float('nan')}
         last_line = (start, self.env_steps)
+        self.progress = Progress(min(max_env_steps, config['MAX_ENV_STEPS']), self.env_steps, quiet)
         try:
             while True:
+                # Collect: run the policy until enough episodes have finished ...
                 episodes = self.collect_episodes(config['EPISODES_PER_UPDATE'], config['UPDATE_STEPS'],
                                                  max_env_steps)
                 self.episode += len(episodes)
                 recent += episodes
+                # ... and update it on them.
                 if episodes:
                     # Only the update is big enough to gain from more threads; the per-step
                     # forward passes run on one, or a second thread would spin between them.
@@ -652,38 +720,60 @@ class REINFORCE:
                 seconds = time.perf_counter() - start
                 out_of_budget = (self.episode >= max_episodes or self.env_steps >= max_env_steps
                                  or seconds >= max_seconds)
-                if self.env_steps < next_eval and not out_of_budget:
-                    continue
+                # Evaluate at the first update after every EVAL_INTERVAL steps, and at the end.
+                evaluating = self.env_steps >= next_eval or out_of_budget
+                result = self.validate(pass_mark=pass_mark) if evaluating else None
+                if log is not None and episodes:
+                    log.add(self.log_row(episodes, stats, seconds, result))
+                self.progress.update(self.env_steps, self.history[-1] if self.history else None)
+                if not evaluating:
+                    continue     # back to collecting
                 next_eval = self.next_evaluation_step()
-                result = self.validate(pass_mark=pass_mark)
                 record = {'episode': self.episode, 'env_steps': self.env_steps,
                           'seconds': seconds, 'updates': self.updates, **result}
                 self.history.append(record)
                 if on_evaluation is not None:
                     on_evaluation(record)
-                if not quiet:
-                    rate = (self.env_steps - last_line[1]) / (time.perf_counter() - last_line[0])
-                    print(progress_line(record, recent, rate, stats), flush=True)
-                    if threshold is not None and result['mean'] >= threshold and \
-                            all(r['mean'] < threshold for r in self.history[:-1]):
-                        print(f"  first evaluation at or above the env's threshold ({threshold:g}) "
-                              f"after {self.env_steps:,} steps, {seconds:.1f} s")
+                rate = (self.env_steps - last_line[1]) / (time.perf_counter() - last_line[0])
+                self.progress.print(progress_line(record, recent, rate, stats))
+                if threshold is not None and result['mean'] >= threshold and \
+                        all(r['mean'] < threshold for r in self.history[:-1]):
+                    self.progress.print(f"  first evaluation at or above the env's threshold "
+                                        f"({threshold:g}) after {self.env_steps:,} steps, {seconds:.1f} s")
                 recent, last_line = [], (time.perf_counter(), self.env_steps)
                 if save_model:
                     self.save_checkpoint(config['MODEL_PATH'])
-                if self.reached_stop_return(result, quiet):
+                if log is not None:
+                    log.save()
+                if self.reached_stop_return(result):
                     break
                 if out_of_budget:
-                    if not quiet:
-                        print("Stopping: the training budget is spent "
-                              "(TRAINING_EPISODES, MAX_ENV_STEPS or MAX_TRAIN_SECONDS)")
+                    self.progress.print("Stopping: the training budget is spent "
+                                        "(TRAINING_EPISODES, MAX_ENV_STEPS or MAX_TRAIN_SECONDS)")
                     break
         except KeyboardInterrupt:
             if save_model:
                 self.save_checkpoint(config['MODEL_PATH'])
-                print(f"\nInterrupted: saved the checkpoint to {config['MODEL_PATH']}")
+                self.progress.print(f"\nInterrupted: saved the checkpoint to {config['MODEL_PATH']}")
             raise
+        finally:
+            self.progress.close()
+            if log is not None:
+                log.close()
         return self.history
+
+    def log_row(self, episodes, stats, seconds, result):
+        """The training log's row for this update (TrainingLog.COLUMNS)."""
+        row = {'env_steps': self.env_steps, 'episodes': self.episode, 'updates': self.updates,
+               'seconds': round(seconds, 3),
+               'return': np.mean([e.rewards.sum() for e in episodes]),
+               'length': np.mean([len(e.rewards) for e in episodes]),
+               'success': np.mean([e.terminated for e in episodes]),
+               **{k: stats[k] for k in ('entropy', 'value_loss', 'explained_variance', 'lag')}}
+        if result is not None:
+            row.update(eval_mean=result['mean'], eval_std=result['std'],
+                       eval_success=result['success'], eval_complete=result['complete'])
+        return row
 
     def next_evaluation_step(self):
         """The next multiple of EVAL_INTERVAL: runs with other batch sizes evaluate at the same
@@ -701,19 +791,18 @@ class REINFORCE:
         return evaluate_policy(self.average_policy, self.config['ENV_ID'], n_episodes,
                                first_seed, self.device, pass_mark)
 
-    def reached_stop_return(self, result, quiet):
+    def reached_stop_return(self, result):
         stop = self.config['STOP_RETURN']
         if stop is None or result['mean'] < stop:
             return False
         # The best of many noisy evaluations overstates the policy: confirm on fresh seeds, on
         # more of them (100 greedy returns have a standard error of about 1.2; 500, about 0.5).
         confirmation = self.validate(self.config['CONFIRM_EPISODES'], pass_mark=stop)
-        if not quiet:
-            verdict = 'Stopping' if confirmation['mean'] >= stop else 'Not confirmed, going on'
-            found = (f"{confirmation['mean']:.1f}" if confirmation['complete']
-                     else f"below {confirmation['mean']:.1f}, given up")
-            print(f"{verdict}: evaluation {result['mean']:.1f} reached STOP_RETURN ({stop:g}); "
-                  f"on {self.config['CONFIRM_EPISODES']} fresh seeds {found}")
+        verdict = 'Stopping' if confirmation['mean'] >= stop else 'Not confirmed, going on'
+        found = (f"{confirmation['mean']:.1f}" if confirmation['complete']
+                 else f"below {confirmation['mean']:.1f}, given up")
+        self.progress.print(f"{verdict}: evaluation {result['mean']:.1f} reached STOP_RETURN "
+                            f"({stop:g}); on {self.config['CONFIRM_EPISODES']} fresh seeds {found}")
         return confirmation['mean'] >= stop
 
     # --- checkpoints ---------------------------------------------------------------------
@@ -729,10 +818,7 @@ class REINFORCE:
             'env_steps': self.env_steps,
             'updates': self.updates,
             'policy_class': type(self.policy_network).__name__,
-            'network': {'state_dim': self.state_dim,
-                        'action_dim': action_dim(self.envs[0].action_space),
-                        'hidden_dim': self.config['HIDDEN_DIM'],
-                        'hide_velocity': self.config['HIDE_VELOCITY']},
+            'network': policy_args(self.config, self.envs[0])[1],
             'config': plain_config(self.config),
         }
 
@@ -792,7 +878,7 @@ def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'
     their mean is below pass_mark no remaining step can lift it back. An untrained policy's
     evaluation then ends after 111 steps instead of 200, with the same pass or fail.
     """
-    envs = [make_env(env_id) for _ in range(n_episodes)]
+    envs = [make_env(env_id, policy_network.frames) for _ in range(n_episodes)]
     observations = np.stack([env.reset(seed=first_seed + i)[0] for i, env in enumerate(envs)])
     returns = [0.0] * n_episodes
     reached_goal = [False] * n_episodes
@@ -823,13 +909,13 @@ def reward_threshold(env_id):
 
 
 def record_video(policy_network, env_id, path, seed, device='cpu'):
-    """Writes one greedy episode as an mp4 with imageio and returns its number of frames.
+    """Writes one greedy episode as an mp4 (or a GIF) with imageio; returns its number of frames.
 
     The article's VideoRecorder is gone from Gymnasium 1.x; we render rgb_array frames.
     """
     # rgb_array frames need no window: SDL's dummy video driver stops pygame looking for a display
     os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')
-    env = make_env(env_id, render_mode='rgb_array')
+    env = make_env(env_id, policy_network.frames, render_mode='rgb_array')
     observation, _ = env.reset(seed=seed)
     policy_network.start(1)
     frames = [env.render()]
@@ -844,10 +930,118 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
     import imageio.v2 as imageio  # imported here: only a run that records needs ffmpeg
 
     def write(tmp_path):
-        # macro_block_size=1 keeps the 600x400 frames as they are (ffmpeg would resize them)
-        imageio.mimwrite(tmp_path, frames, fps=fps, macro_block_size=1)
+        if path.endswith('.gif'):     # for the README: every other frame, half size, looping
+            imageio.mimwrite(tmp_path, [f[::2, ::2] for f in frames[::2]], duration=2000 / fps, loop=0)
+        else:   # macro_block_size=1 keeps the 600x400 frames as they are (ffmpeg would resize them)
+            imageio.mimwrite(tmp_path, frames, fps=fps, macro_block_size=1)
     atomic_write(path, write, by_name=True)
     return len(frames)
+
+
+# The best greedy mean return there is over MountainCar-v0's starts, about -97.7 (the figure
+# issue 7 quotes; main.py does not compute it): a curve's ceiling. None where we know of none.
+BEST_GREEDY_RETURN = {'MountainCar-v0': -97.7}
+
+
+class TrainingLog:
+    """LOG_PATH (model/training_log.csv): a row per update, and CURVE_PATH, the learning curve
+    drawn from the rows at every checkpoint (at most every CURVE_SECONDS) and at the end. A
+    resumed run keeps the rows up to its checkpoint and appends to them."""
+    COLUMNS = ('env_steps', 'episodes', 'updates', 'seconds', 'return', 'length', 'success',
+               'entropy', 'value_loss', 'explained_variance', 'lag',
+               'eval_mean', 'eval_std', 'eval_success', 'eval_complete')
+    CURVE_SECONDS = 10.0      # drawing takes ~0.1 s: a run that evaluates every second skips some
+
+    def __init__(self, path, curve_path, env_id, resume_at_step=None):
+        self.path, self.curve_path, self.env_id = path, curve_path, env_id
+        self.rows = read_training_log(path, resume_at_step) if resume_at_step is not None else []
+        self.seconds_before = self.rows[-1]['seconds'] if self.rows else 0.0
+        atomic_write(path, lambda f: f.write(csv_text(self.COLUMNS, self.rows).encode()))
+        self.file = open(path, 'a', newline='', encoding='utf-8')
+        self.writer = csv.DictWriter(self.file, self.COLUMNS)
+        self.drawn_at = 0.0
+
+    def add(self, row):
+        row = {**{c: '' for c in self.COLUMNS}, **row, 'seconds': self.seconds_before + row['seconds']}
+        self.writer.writerow({k: f"{v:.6g}" if isinstance(v, (float, np.floating)) else v
+                              for k, v in row.items()})
+        self.rows.append(row)
+
+    def save(self, force=False):
+        self.file.flush()
+        if self.curve_path and (force or time.perf_counter() - self.drawn_at >= self.CURVE_SECONDS):
+            draw_learning_curve(self.rows, self.curve_path, self.env_id)
+            self.drawn_at = time.perf_counter()
+
+    def close(self):
+        if not self.file.closed:
+            self.save(force=True)
+            self.file.close()
+
+
+def csv_text(columns, rows):
+    out = io.StringIO()
+    writer = csv.DictWriter(out, columns, lineterminator='\n')
+    writer.writeheader()
+    writer.writerows(rows)
+    return out.getvalue()
+
+
+def read_training_log(path, up_to_step):
+    """The rows of a training log up to env step up_to_step (those a checkpoint there has seen),
+    as numbers; a row cut short by a kill, or rows past the checkpoint, are left out."""
+    if not os.path.isfile(path):
+        return []
+    with open(path, newline='', encoding='utf-8') as f:
+        rows = list(csv.DictReader(f))
+    kept = []
+    for row in rows:
+        if None in row.values() or not row['env_steps'].isdigit() or int(row['env_steps']) > up_to_step:
+            break
+        kept.append({k: int(v) if k in ('env_steps', 'episodes', 'updates') else
+                     (v == 'True' if k == 'eval_complete' else float(v) if v else '')
+                     for k, v in row.items()})
+    return kept
+
+
+def draw_learning_curve(rows, path, env_id):
+    """The greedy evaluations, and the training episodes' return and length, against env steps."""
+    import matplotlib                 # imported here: only a run that draws needs it
+    matplotlib.use('Agg')             # no display
+    import matplotlib.pyplot as plt
+    steps = np.array([r['env_steps'] for r in rows])
+    evaluated = [r for r in rows if r['eval_mean'] != '']
+    figure, (top, middle, bottom) = plt.subplots(3, 1, figsize=(8, 8), sharex=True,
+                                                 gridspec_kw={'height_ratios': [2, 1, 1]})
+    complete = [r for r in evaluated if r['eval_complete']]
+    given_up = [r for r in evaluated if not r['eval_complete']]
+    x = np.array([r['env_steps'] for r in complete])
+    mean = np.array([r['eval_mean'] for r in complete])
+    std = np.array([r['eval_std'] for r in complete])
+    top.plot(x, mean, 'o-', color='C0', markersize=3, label='greedy evaluation (mean +- std)')
+    top.fill_between(x, mean - std, mean + std, color='C0', alpha=0.2)
+    if given_up:
+        top.plot([r['env_steps'] for r in given_up], [r['eval_mean'] for r in given_up], 'v',
+                 color='C0', alpha=0.4, markersize=4, label='given up: below this')
+    threshold = reward_threshold(env_id)
+    if threshold is not None:
+        top.axhline(threshold, color='C2', linestyle='--', label=f"the env's threshold ({threshold:g})")
+    best = BEST_GREEDY_RETURN.get(env_id)
+    if best is not None:
+        top.axhline(best, color='C3', linestyle=':', label=f"best achievable (about {best:g})")
+    top.set_ylabel('greedy return')
+    top.set_title(f'REINFORCE on {env_id}')
+    top.legend(loc='lower right', fontsize=8)
+    middle.plot(steps, [r['return'] for r in rows], color='C1', linewidth=0.8)
+    middle.set_ylabel('training return')
+    bottom.plot(steps, [r['length'] for r in rows], color='C4', linewidth=0.8)
+    bottom.set_yscale('log')
+    bottom.set_ylabel('training length')
+    bottom.set_xlabel('env steps')
+    for axes in (top, middle, bottom):
+        axes.grid(alpha=0.3)
+    atomic_write(path, lambda f: figure.savefig(f, format='png', dpi=80, bbox_inches='tight'))
+    plt.close(figure)
 
 
 def show_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'):
@@ -1215,7 +1409,9 @@ def parse_flags(argv):
         if name not in config:
             raise UsageError(f"unknown flag '{name}' (python main.py --help lists the flags)")
         given[name] = parse_value(name, text, config[name])
-    config.update(ENV_DEFAULTS.get(given.get('ENV_ID', config['ENV_ID']), {}))
+    for (flag, value), defaults in VARIANT_DEFAULTS.items():
+        if given.get(flag, config[flag]) == value:
+            config.update(defaults)
     config.update(given)
     check_config(config)
     return config
@@ -1255,12 +1451,18 @@ def check_config(config):
         gym.spec(config['ENV_ID'])
     except gym.error.Error:
         raise UsageError(f"ENV_ID={config['ENV_ID']}: not a registered Gymnasium env") from None
-    require(config['ENV_ID'] in ('MountainCar-v0', *ENV_DEFAULTS),
-            f"ENV_ID={config['ENV_ID']}: use MountainCar-v0 or {', '.join(ENV_DEFAULTS)}")
+    require(config['ENV_ID'] in ENV_IDS, f"ENV_ID={config['ENV_ID']}: use one of {', '.join(ENV_IDS)}")
     require(not config['EVAL_GIVE_UP'] or config['ENV_ID'] == 'MountainCar-v0',
             "EVAL_GIVE_UP=True needs MountainCar-v0, where every reward is -1; use EVAL_GIVE_UP=False")
+    require(config['CURVE_PATH'] is None or config['LOG_PATH'] is not None,
+            f"CURVE_PATH={config['CURVE_PATH']}: the curve is drawn from the training log; "
+            "give a LOG_PATH, or CURVE_PATH=None")
     require(config['INIT_STD'] > 0, f"INIT_STD={config['INIT_STD']}: must be > 0")
     require(config['POLICY'] in POLICIES, f"POLICY={config['POLICY']}: use one of {', '.join(POLICIES)}")
+    require(config['POLICY'] != 'cnn' or not config['HIDE_VELOCITY'],
+            "HIDE_VELOCITY=True: for a policy that sees states; POLICY=cnn sees frames, use POLICY=lstm")
+    require(config['POLICY'] != 'cnn' or config['RENDER_MODE'] is None,
+            "RENDER_MODE=human: POLICY=cnn renders its frames off-screen; watch the video at VIDEO_PATH")
     require(config['POLICY'] == 'mlp' or config['ENV_ID'] == 'MountainCar-v0',
             f"POLICY={config['POLICY']}: written for MountainCar-v0's discrete actions; use POLICY=mlp")
     check_seed_ranges(config)
@@ -1311,12 +1513,16 @@ def plain_config(config):
     return {k: v for k, v in config.items() if v is None or isinstance(v, (bool, int, float, str))}
 
 
-def choose_device(name):
+def choose_device(name, policy='mlp'):
     """The device, and why it was chosen."""
     if name == 'auto':
-        # Every policy here is a 128-128 MLP fed a few states per step: on a GPU each step would
-        # add a host-device copy and a kernel launch per layer, costing more than the arithmetic
-        # it moves (Stable-Baselines3 warns of the same for its MLP policies).
+        if policy == 'cnn' and torch.cuda.is_available():
+            return torch.device('cuda'), "auto: the CNN's convolutions over frames run faster on a GPU"
+        if policy == 'cnn':
+            return torch.device('cpu'), "auto: no CUDA device here for the CNN"
+        # The other policies are 128-unit MLPs (or an LSTM) fed a few states per step: on a GPU
+        # each step would add a host-device copy and a kernel launch per layer, costing more than
+        # the arithmetic it moves (Stable-Baselines3 warns of the same for its MLP policies).
         return torch.device('cpu'), "auto: small MLPs run fastest on the CPU; DEVICE=cuda or mps to override"
     if name == 'cuda' and not torch.cuda.is_available():
         raise UsageError("DEVICE=cuda: no CUDA device here; use DEVICE=auto or DEVICE=cpu")
@@ -1331,14 +1537,40 @@ def seed_everything(seed):
     torch.manual_seed(seed)
 
 
-def make_env(env_id, **kwargs):
+def make_env(env_id, frames=False, **kwargs):
     """gym.make, and for continuous actions a wrapper that clips them to the action space:
     a Gaussian's sample can fall outside it, and MountainCarContinuous charges its energy
-    penalty on the action as given."""
+    penalty on the action as given. frames=True: the observations are the env's rendered
+    frames (POLICY='cnn'), see FrameObservation."""
+    if frames:
+        os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')    # rgb_array frames need no window
+        env = gym.make(env_id, **{**kwargs, 'render_mode': 'rgb_array'})
+        return gym.wrappers.FrameStackObservation(FrameObservation(env), FRAME_STACK)
     env = gym.make(env_id, **kwargs)
     if isinstance(env.action_space, gym.spaces.Box):
         env = gym.wrappers.ClipAction(env)
     return env
+
+
+class FrameObservation(gym.ObservationWrapper):
+    """The observation is the env's own rendered frame (600x400 RGB), in gray and 8 times
+    smaller (75x50, each pixel the mean of an 8x8 block, so a move of a fraction of a pixel
+    still changes it), inverted so that the background is 0 and the car, the track and the
+    flag are bright. FrameStackObservation then stacks the last FRAME_STACK of them."""
+    BLOCK = 8
+
+    def __init__(self, env):
+        super().__init__(env)
+        shape = (env.unwrapped.screen_height // self.BLOCK, env.unwrapped.screen_width // self.BLOCK)
+        self.observation_space = gym.spaces.Box(0, 255, shape, dtype=np.uint8)
+
+    def observation(self, observation):
+        # the track and the car are gray: one channel will do
+        gray = self.env.render()[..., 1].astype(np.uint16)
+        h, w, b = *self.observation_space.shape, self.BLOCK
+        rows = gray.reshape(h, b, w * b).sum(axis=1)        # the sum of each band of 8 rows ...
+        blocks = rows.reshape(h, w, b).sum(axis=2)          # ... and of 8 columns in each band
+        return 255 - (blocks // b ** 2).astype(np.uint8)
 
 
 def make_training_envs(config):
@@ -1348,8 +1580,8 @@ def make_training_envs(config):
     limit = config['TRAIN_TIME_LIMIT']
     # Gymnasium's passive env checker validates an env's API on its first steps, then only adds
     # a wrapper call to every step: off for the training envs (12% faster), on for evaluation.
-    return [make_env(config['ENV_ID'], max_episode_steps=-1 if limit is None else limit,
-                     disable_env_checker=True)
+    return [make_env(config['ENV_ID'], frames=config['POLICY'] == 'cnn',
+                     max_episode_steps=-1 if limit is None else limit, disable_env_checker=True)
             for _ in range(config['NUM_ENVS'])]
 
 
@@ -1362,20 +1594,30 @@ def action_dim(action_space):
     return action_space.shape[0] if isinstance(action_space, gym.spaces.Box) else int(action_space.n)
 
 
-def build_networks(config, env, device):
-    state_dim = env.observation_space.shape[0]
-    bounds = (env.observation_space.low, env.observation_space.high) if config['SCALE_OBS'] else (None, None)
-    shape = (state_dim, action_dim(env.action_space), config['HIDDEN_DIM'], *bounds)
-    hide = config['HIDE_VELOCITY']
+def policy_args(config, env):
+    """The policy network's class and the arguments that build it again from a checkpoint (the
+    observation bounds of the scaler are in its weights)."""
+    args = {'action_dim': action_dim(env.action_space), 'hidden_dim': config['HIDDEN_DIM']}
+    if config['POLICY'] == 'cnn':
+        return CNNPolicyNetwork, {'frame_shape': env.observation_space.shape, **args}
+    args = {'state_dim': env.observation_space.shape[0], **args,
+            'hide_velocity': config['HIDE_VELOCITY']}
     if isinstance(env.action_space, gym.spaces.Box):
-        policy = ContinuousPolicyNetwork(*shape, init_std=config['INIT_STD'], hide_velocity=hide)
-    elif config['POLICY'] == 'lstm':
-        policy = RNNPolicyNetwork(*shape, hide_velocity=hide)
-    else:
-        policy = PolicyNetwork(*shape, hide_velocity=hide)
+        return ContinuousPolicyNetwork, {**args, 'init_std': config['INIT_STD']}
+    return (RNNPolicyNetwork if config['POLICY'] == 'lstm' else PolicyNetwork), args
+
+
+def build_networks(config, env, device):
+    cls, args = policy_args(config, env)
+    if cls is CNNPolicyNetwork:
+        policy = cls(**args)
+        value = CNNValueNetwork(args['frame_shape'], config['HIDDEN_DIM'])
+        return policy.to(device), value.to(device)
+    bounds = (env.observation_space.low, env.observation_space.high) if config['SCALE_OBS'] else (None, None)
+    policy = cls(**args, obs_low=bounds[0], obs_high=bounds[1])
     # The baseline sees the whole state even with HIDE_VELOCITY: any b(s_t) that does not depend
     # on a_t leaves the gradient unbiased, and it is used in training only, never to act.
-    value = ValueNetwork(state_dim, config['HIDDEN_DIM'], *bounds)
+    value = ValueNetwork(args['state_dim'], config['HIDDEN_DIM'], *bounds)
     return policy.to(device), value.to(device)
 
 
@@ -1425,6 +1667,40 @@ def atomic_write(path, write, by_name=False):
                 os.remove(tmp_path)
 
 
+class Progress:
+    """What training shows as it goes. On a terminal: a live tqdm bar (env steps against the
+    budget, the latest evaluation and its success rate, steps/s) under the lines it prints.
+    Elsewhere (a log file, CI): the lines only, one per evaluation. quiet: nothing at all."""
+
+    def __init__(self, total, done, quiet):
+        self.quiet, self.done = quiet, done
+        self.bar = None
+        if not quiet and sys.stdout.isatty():
+            from tqdm import tqdm      # comes with optuna
+            self.bar = tqdm(total=total, initial=done, unit='step', unit_scale=True,
+                            dynamic_ncols=True, leave=False)
+
+    def update(self, done, evaluation=None):
+        if self.bar is not None:
+            if evaluation is not None:
+                self.bar.set_postfix(eval=f"{evaluation['mean']:.1f}",
+                                     success=f"{evaluation['success']:.0%}", refresh=False)
+            self.bar.update(done - self.done)
+        self.done = done
+
+    def print(self, line):
+        if self.quiet:
+            return
+        if self.bar is not None:
+            self.bar.write(line)
+        else:
+            print(line, flush=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
 @contextlib.contextmanager
 def torch_threads(n):
     """Lets PyTorch use n CPU threads inside the block, and one after it."""
@@ -1465,7 +1741,8 @@ def read_checkpoint(path):
     return checkpoint
 
 
-POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyNetwork, RNNPolicyNetwork)}
+POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyNetwork,
+                                                 RNNPolicyNetwork, CNNPolicyNetwork)}
 
 
 def load_policy(path):
@@ -1533,7 +1810,7 @@ def save_params_file(path, params):
 
 def run(config):
     """Does what the flags ask, and returns a summary dict (the benchmarks read it)."""
-    device, why = choose_device(config['DEVICE'])
+    device, why = choose_device(config['DEVICE'], config['POLICY'])
     print(f"Device: {device} ({why})")
     if config['RENDER_MODE'] == 'human' and not has_display():
         raise UsageError("RENDER_MODE=human: no display here (no DISPLAY or WAYLAND_DISPLAY, or "
@@ -1566,9 +1843,14 @@ def run(config):
               f"(training time limit {config['TRAIN_TIME_LIMIT']} steps), "
               f"an update per {config['EPISODES_PER_UPDATE']} episodes"
               + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
+        log = None
+        if config['LOG_PATH'] is not None:
+            log = TrainingLog(config['LOG_PATH'], config['CURVE_PATH'], config['ENV_ID'],
+                              resume_at_step=trainer.env_steps if config['RESUME'] else None)
         started = time.perf_counter()
         summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
-                                           config['MAX_TRAIN_SECONDS'], save_model=config['SAVE_MODEL'])
+                                           config['MAX_TRAIN_SECONDS'], save_model=config['SAVE_MODEL'],
+                                           log=log)
         summary['train_seconds'] = time.perf_counter() - started
         summary['env_steps'] = trainer.env_steps
         close_envs(trainer.envs)
@@ -1604,6 +1886,8 @@ def run(config):
 def files_written(config):
     """The flags naming the files this run writes (the study's own files aside)."""
     writes = {'MODEL_PATH': config['TRAIN'] and config['SAVE_MODEL'],
+              'LOG_PATH': config['TRAIN'] and config['LOG_PATH'] is not None,
+              'CURVE_PATH': config['TRAIN'] and config['CURVE_PATH'] is not None,
               'VIDEO_PATH': config['SAVE_VIDEO'], 'PARAMS_PATH': config['FINETUNE']}
     return [flag for flag, on in writes.items() if on]
 

@@ -165,8 +165,9 @@ def test_advantages_subtract_the_baseline_and_normalize(tiny):
     returns = -torch.arange(64, dtype=torch.float32)
     with torch.no_grad():
         values = trainer.value_network(observations)
-    baseline = trainer.fit_baseline(observations, returns, [64])
+    baseline, value_loss = trainer.fit_baseline(observations, returns, [64])
     torch.testing.assert_close(baseline, values * config['RETURN_SCALE'])
+    assert value_loss == pytest.approx(((values - returns / config['RETURN_SCALE']) ** 2).mean().item())
     # the value gradient is that of mean (V - G / scale)^2
     want = torch.autograd.grad(((trainer.value_network(observations) - returns / config['RETURN_SCALE']) ** 2).mean(),
                                trainer.value_network.fc3.bias)[0]
@@ -175,9 +176,17 @@ def test_advantages_subtract_the_baseline_and_normalize(tiny):
     got = trainer.compute_advantages(returns, baseline)
     np.testing.assert_allclose(got, (raw - raw.mean()) / (raw.std() + 1e-8), rtol=1e-4, atol=1e-5)
     trainer.config = {**config, 'BASELINE': False, 'NORMALIZE_ADVANTAGES': False}
-    no_baseline = trainer.fit_baseline(observations, returns, [64])
+    no_baseline, _ = trainer.fit_baseline(observations, returns, [64])
     assert torch.equal(no_baseline, torch.zeros(64))
     assert torch.equal(trainer.compute_advantages(returns, no_baseline), returns)
+
+
+def test_explained_variance():
+    returns = torch.tensor([-10.0, -20.0, -30.0, -40.0])
+    assert main.explained_variance(returns, returns) == 1.0          # b = G explains everything
+    assert main.explained_variance(returns, torch.full((4,), -25.0)) == pytest.approx(0.0)
+    assert main.explained_variance(returns, -returns) < 0            # worse than the mean
+    assert np.isnan(main.explained_variance(returns, returns, has_baseline=False))
 
 
 def test_policy_takes_raw_observations_and_returns_probabilities():
