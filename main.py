@@ -704,8 +704,15 @@ class REINFORCE:
         stats = {'entropy': float('nan'), 'lag': float('nan')}
         last_line = (start, self.env_steps)
         self.progress = Progress(min(max_env_steps, config['MAX_ENV_STEPS']), self.env_steps, quiet)
-        try:
+        with self.progress, ctrl_c_deferred(self.progress) as ctrl_c:
             while True:
+                # A Ctrl-C stops the run here, between two updates: the checkpoint is then the
+                # whole state of the run, and RESUME=True goes on as if nothing had happened.
+                if ctrl_c:
+                    if save_model:
+                        self.save_checkpoint(config['MODEL_PATH'])
+                        self.progress.print(f"Interrupted: saved the checkpoint to {config['MODEL_PATH']}")
+                    raise KeyboardInterrupt
                 # Collect: run the policy until enough episodes have finished ...
                 episodes = self.collect_episodes(config['EPISODES_PER_UPDATE'], config['UPDATE_STEPS'],
                                                  max_env_steps)
@@ -725,7 +732,7 @@ class REINFORCE:
                 result = self.validate(pass_mark=pass_mark) if evaluating else None
                 if log is not None and episodes:
                     log.add(self.log_row(episodes, stats, seconds, result))
-                self.progress.update(self.env_steps, self.history[-1] if self.history else None)
+                self.progress.update(self.env_steps, result)
                 if not evaluating:
                     continue     # back to collecting
                 next_eval = self.next_evaluation_step()
@@ -741,25 +748,18 @@ class REINFORCE:
                     self.progress.print(f"  first evaluation at or above the env's threshold "
                                         f"({threshold:g}) after {self.env_steps:,} steps, {seconds:.1f} s")
                 recent, last_line = [], (time.perf_counter(), self.env_steps)
+                stopping = self.reached_stop_return(result)
+                # Checkpoint after the confirmation, so that it knows the seeds that one used.
                 if save_model:
                     self.save_checkpoint(config['MODEL_PATH'])
                 if log is not None:
                     log.save()
-                if self.reached_stop_return(result):
+                if stopping:
                     break
                 if out_of_budget:
                     self.progress.print("Stopping: the training budget is spent "
                                         "(TRAINING_EPISODES, MAX_ENV_STEPS or MAX_TRAIN_SECONDS)")
                     break
-        except KeyboardInterrupt:
-            if save_model:
-                self.save_checkpoint(config['MODEL_PATH'])
-                self.progress.print(f"\nInterrupted: saved the checkpoint to {config['MODEL_PATH']}")
-            raise
-        finally:
-            self.progress.close()
-            if log is not None:
-                log.close()
         return self.history
 
     def log_row(self, episodes, stats, seconds, result):
@@ -820,6 +820,10 @@ class REINFORCE:
             'policy_class': type(self.policy_network).__name__,
             'network': policy_args(self.config, self.envs[0])[1],
             'config': plain_config(self.config),
+            # what a resumed run needs to go on exactly as this one would have (see resume_state)
+            'validation_episodes': self.validation_episodes,
+            'history': self.history,
+            'resume_state': resume_state(self),
         }
 
     def save_checkpoint(self, path):
@@ -844,6 +848,10 @@ class REINFORCE:
         self.episode = checkpoint['episode']
         self.env_steps = checkpoint['env_steps']
         self.updates = checkpoint['updates']
+        # later evaluations draw validation seeds after those already used
+        self.validation_episodes = checkpoint.get('validation_episodes', 0)
+        self.history = checkpoint.get('history', [])
+        restore_resume_state(self, checkpoint.get('resume_state'))
 
 
 def progress_line(record, episodes, steps_per_second, stats):
@@ -963,8 +971,7 @@ class TrainingLog:
 
     def add(self, row):
         row = {**{c: '' for c in self.COLUMNS}, **row, 'seconds': self.seconds_before + row['seconds']}
-        self.writer.writerow({k: f"{v:.6g}" if isinstance(v, (float, np.floating)) else v
-                              for k, v in row.items()})
+        self.writer.writerow(csv_fields(row))
         self.rows.append(row)
 
     def save(self, force=False):
@@ -978,13 +985,24 @@ class TrainingLog:
             self.save(force=True)
             self.file.close()
 
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
 
 def csv_text(columns, rows):
     out = io.StringIO()
     writer = csv.DictWriter(out, columns, lineterminator='\n')
     writer.writeheader()
-    writer.writerows(rows)
+    writer.writerows(csv_fields(row) for row in rows)
     return out.getvalue()
+
+
+def csv_fields(row):
+    """A row's numbers as text, with 6 significant digits."""
+    return {k: f"{v:.6g}" if isinstance(v, (float, np.floating)) else v for k, v in row.items()}
 
 
 def read_training_log(path, up_to_step):
@@ -999,7 +1017,7 @@ def read_training_log(path, up_to_step):
         if None in row.values() or not row['env_steps'].isdigit() or int(row['env_steps']) > up_to_step:
             break
         kept.append({k: int(v) if k in ('env_steps', 'episodes', 'updates') else
-                     (v == 'True' if k == 'eval_complete' else float(v) if v else '')
+                     (v == 'True' if k == 'eval_complete' and v else float(v) if v else '')
                      for k, v in row.items()})
     return kept
 
@@ -1633,6 +1651,84 @@ def build_trainer(config, device):
     return REINFORCE(envs, policy, value, config, device)
 
 
+def resume_state(trainer):
+    """Everything else that the rest of a run depends on: every random generator, and each
+    training env where it is, with the episode it is in the middle of (a resumed run finishes
+    those episodes, as the uninterrupted run would). Left out for POLICY='cnn': its episodes in
+    progress are frames, hundreds of MB; a resumed CNN run starts its envs afresh."""
+    state = {'python': random.getstate(), 'numpy': numpy_global_state(), 'torch': torch.get_rng_state(),
+             'actions': trainer.rng.bit_generator.state}
+    if trainer.observations is not None and not trainer.policy_network.frames:
+        state['envs'] = [env_state(env) for env in trainer.envs]
+        state['episodes'] = [recorder_state(r) for r in trainer.recorders]
+        state['observations'] = torch.from_numpy(trainer.observations.copy())
+        memory = getattr(trainer.policy_network, 'memory', None)      # an LSTM's (h, c)
+        state['memory'] = None if memory is None else list(memory)
+    return state
+
+
+def restore_resume_state(trainer, state):
+    if state is None:
+        return         # a checkpoint of an older main.py: the run goes on, not exactly
+    random.setstate(state['python'])
+    np.random.set_state(state['numpy'])
+    torch.set_rng_state(state['torch'])
+    trainer.rng.bit_generator.state = state['actions']
+    if 'envs' not in state:
+        return
+    for env, saved in zip(trainer.envs, state['envs']):
+        restore_env_state(env, saved)
+    trainer.recorders = [restore_recorder(saved, trainer) for saved in state['episodes']]
+    trainer.observations = state['observations'].numpy().copy()
+    if state['memory'] is not None:
+        trainer.policy_network.memory = tuple(m.to(trainer.device) for m in state['memory'])
+
+
+def numpy_global_state():
+    kind, key, pos, has_gauss, gauss = np.random.get_state()
+    return (kind, key.tolist(), pos, has_gauss, gauss)
+
+
+def env_state(env):
+    """A MountainCar env's state (position, velocity), its time limit's step count, and the
+    random generator its next reset draws from."""
+    limit = time_limit(env)
+    return {'state': torch.from_numpy(np.array(env.unwrapped.state, dtype=np.float64)),
+            'elapsed_steps': None if limit is None else limit._elapsed_steps,
+            'rng': env.unwrapped.np_random.bit_generator.state}
+
+
+def restore_env_state(env, saved):
+    env.reset()          # gymnasium steps an env only after a reset; then its state is put back
+    env.unwrapped.state = saved['state'].numpy().copy()
+    if saved['elapsed_steps'] is not None:
+        time_limit(env)._elapsed_steps = saved['elapsed_steps']
+    env.unwrapped.np_random.bit_generator.state = saved['rng']
+
+
+def time_limit(env):
+    """The env's TimeLimit wrapper, or None (TRAIN_TIME_LIMIT=None)."""
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, gym.wrappers.TimeLimit):
+            return env
+        env = env.env
+    return None
+
+
+def recorder_state(recorder):
+    return {'first_update': recorder.first_update,
+            **{name: torch.from_numpy(np.array(getattr(recorder, name)))
+               for name in ('observations', 'actions', 'rewards')}}
+
+
+def restore_recorder(saved, trainer):
+    recorder = trainer.new_recorder()
+    recorder.first_update = saved['first_update']
+    for name in ('observations', 'actions', 'rewards'):
+        getattr(recorder, name).frombytes(saved[name].numpy().tobytes())
+    return recorder
+
+
 def check_writable(flag, path):
     """Refuses a path whose folder cannot be made or written, or a disk nearly full, without
     creating anything (atomic_write makes the folder when it first writes)."""
@@ -1644,6 +1740,31 @@ def check_writable(flag, path):
                          f"folder); choose another path")
     if shutil.disk_usage(existing).free < 16 * 2 ** 20:
         raise UsageError(f"{flag}={path}: the disk of {existing} has less than 16 MiB free")
+
+
+def remove_stale_temporaries(path):
+    """Removes the temporary files that atomic_write left next to path in a run killed while
+    writing (SIGKILL, a power cut): each is named after its writer's process id, and is stale
+    once that process is gone."""
+    folder = os.path.dirname(os.path.abspath(path))
+    root, ext = os.path.splitext(os.path.basename(path))
+    temporary = re.compile(rf"\.{re.escape(root)}\.tmp(\d+){re.escape(ext)}")
+    for name in os.listdir(folder) if os.path.isdir(folder) else []:
+        match = temporary.fullmatch(name)
+        if match and not process_running(int(match[1])):
+            os.remove(os.path.join(folder, name))
+
+
+def process_running(pid):
+    if os.name == 'nt':
+        return True       # os.kill(pid, 0) would end the process on Windows: keep its files
+    try:
+        os.kill(pid, 0)   # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True       # it exists, and is someone else's
+    return True
 
 
 def atomic_write(path, write, by_name=False):
@@ -1699,6 +1820,34 @@ class Progress:
     def close(self):
         if self.bar is not None:
             self.bar.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@contextlib.contextmanager
+def ctrl_c_deferred(progress):
+    """A first Ctrl-C (SIGINT) only sets a flag, which the training loop reads between two
+    updates (it saves the checkpoint there and stops); a second one stops at once, and
+    MODEL_PATH keeps the last checkpoint. Yields the flag, a list that is empty until then."""
+    if threading.current_thread() is not threading.main_thread():
+        yield []         # signals reach the main thread only
+        return
+    pressed = []
+
+    def handler(signum, frame):
+        if pressed:
+            raise KeyboardInterrupt
+        pressed.append(signum)
+        progress.print("Ctrl-C: stopping after this update (Ctrl-C again: at once, without saving)")
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield pressed
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @contextlib.contextmanager
@@ -1823,6 +1972,7 @@ def run(config):
     # ... and that the files it will write can be written, before hours of training.
     for flag in files_written(config):
         check_writable(flag, config[flag])
+        remove_stale_temporaries(config[flag])
 
     tuned = None
     if config['FINETUNE']:
@@ -1843,14 +1993,11 @@ def run(config):
               f"(training time limit {config['TRAIN_TIME_LIMIT']} steps), "
               f"an update per {config['EPISODES_PER_UPDATE']} episodes"
               + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
-        log = None
-        if config['LOG_PATH'] is not None:
-            log = TrainingLog(config['LOG_PATH'], config['CURVE_PATH'], config['ENV_ID'],
-                              resume_at_step=trainer.env_steps if config['RESUME'] else None)
         started = time.perf_counter()
-        summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
-                                           config['MAX_TRAIN_SECONDS'], save_model=config['SAVE_MODEL'],
-                                           log=log)
+        with open_training_log(config, trainer) as log:
+            summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
+                                               config['MAX_TRAIN_SECONDS'],
+                                               save_model=config['SAVE_MODEL'], log=log)
         summary['train_seconds'] = time.perf_counter() - started
         summary['env_steps'] = trainer.env_steps
         close_envs(trainer.envs)
@@ -1881,6 +2028,15 @@ def run(config):
         print(f"Saved video of one greedy episode ({frames} frames) to {config['VIDEO_PATH']}")
     print_summary(config, summary, type(policy).__name__, verdict, threshold)
     return summary
+
+
+def open_training_log(config, trainer):
+    """The TrainingLog at LOG_PATH (continued where the checkpoint stopped, with RESUME), or
+    none (LOG_PATH=None)."""
+    if config['LOG_PATH'] is None:
+        return contextlib.nullcontext(None)
+    return TrainingLog(config['LOG_PATH'], config['CURVE_PATH'], config['ENV_ID'],
+                       resume_at_step=trainer.env_steps if config['RESUME'] else None)
 
 
 def files_written(config):

@@ -1,4 +1,4 @@
-"""The policy networks behind one interface: the softmax policy and the Gaussian one (3.1.2)."""
+"""The policy networks behind one interface: softmax (4.2), Gaussian (3.1.2), LSTM and CNN (3.1.1)."""
 import math
 
 import numpy as np
@@ -41,11 +41,25 @@ def test_gaussian_samples_follow_the_distribution():
     assert abs(actions.mean() - mu) < 0.02 and abs(actions.std() - 0.5) < 0.02
 
 
-@pytest.mark.parametrize('make', [lambda: main.PolicyNetwork(2, 3, 16), gaussian],
-                         ids=['softmax', 'gaussian'])
-def test_the_loss_reaches_every_parameter(make):
+FRAMES = (main.FRAME_STACK, 50, 75)
+
+
+def cnn():
+    torch.manual_seed(0)
+    return main.CNNPolicyNetwork(FRAMES, 3, 16)
+
+
+def random_frames(n, seed=0):
+    return torch.as_tensor(np.random.default_rng(seed).integers(0, 256, (n, *FRAMES)), dtype=torch.uint8)
+
+
+@pytest.mark.parametrize('make, states', [
+    (lambda: main.PolicyNetwork(2, 3, 16), lambda: torch.randn(64, 2) * 0.5),
+    (gaussian, lambda: torch.randn(64, 2) * 0.5),
+    (cnn, lambda: random_frames(64))], ids=['softmax', 'gaussian', 'cnn'])
+def test_the_loss_reaches_every_parameter(make, states):
     policy = make()
-    states = torch.randn(64, 2) * 0.5
+    states = states()
     with torch.no_grad():
         actions = torch.as_tensor(policy.sample(states, np.random.default_rng(1)))
     loss, _ = main.reinforce_loss(policy, states, actions, torch.randn(64), 0.01)
@@ -152,3 +166,52 @@ def test_an_lstm_run_with_hidden_velocity_end_to_end(tiny, tmp_path):
     result = run_main(['TRAIN=False', f'MODEL_PATH={model}', 'SAVE_VIDEO=False',
                        'EVAL_EPISODES=3'], tmp_path)
     assert result.returncode == 0 and 'RNNPolicyNetwork on MountainCar-v0' in result.stdout
+
+
+def test_the_cnn_gives_probabilities_for_a_batch_of_frames():
+    policy = cnn()
+    with torch.no_grad():
+        probs = policy(random_frames(5))
+        actions = policy.sample(random_frames(5), np.random.default_rng(0))
+    assert probs.shape == (5, 3) and torch.allclose(probs.sum(dim=1), torch.ones(5))
+    assert actions.shape == (5,) and set(actions.tolist()) <= {0, 1, 2}
+    value = main.CNNValueNetwork(FRAMES, 16)
+    assert value(random_frames(5)).shape == (5,)
+
+
+def test_the_frames_show_the_car_and_where_it_went():
+    env = main.make_env('MountainCar-v0', frames=True)
+    frames, _ = env.reset(seed=0)
+    assert frames.shape == FRAMES and frames.dtype == np.uint8
+    assert (frames[0] == frames[-1]).all()            # at the start: the first frame, repeated
+    assert np.median(frames) == 0 and frames.max() > 200   # a dark background, a bright car
+    for _ in range(20):
+        previous = frames
+        frames, *_ = env.step(2)                     # push right: the car moves
+    assert (frames[0] == previous[-1]).all()          # the stack shifts by one frame a step
+    assert not (frames[-1] == frames[0]).all()
+    env.close()
+
+
+def test_a_cnn_run_end_to_end_and_its_checkpoint_evaluated_as_trained(tiny, tmp_path):
+    model = tmp_path / 'model.pth'
+    result = run_main([*tiny, 'POLICY=cnn', 'TRAIN_TIME_LIMIT=200', 'TRAINING_EPISODES=4',
+                       'EVAL_EPISODES=2', 'EVAL_INTERVAL=800', f'MODEL_PATH={model}',
+                       'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert 'Device: cpu (auto: no CUDA device here for the CNN)' in result.stdout
+    policy = main.load_policy(str(model))
+    assert isinstance(policy, main.CNNPolicyNetwork)
+    result = run_main(['TRAIN=False', f'MODEL_PATH={model}', f'VIDEO_PATH={tmp_path}/v.mp4',
+                       'EVAL_EPISODES=2'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert 'CNNPolicyNetwork on MountainCar-v0' in result.stdout and (tmp_path / 'v.mp4').stat().st_size > 0
+
+
+def test_cnn_defaults_and_refusals():
+    assert main.parse_flags(['POLICY=cnn'])['MAX_TRAIN_SECONDS'] == 1200.0
+    assert main.parse_flags(['POLICY=cnn', 'MAX_TRAIN_SECONDS=60'])['MAX_TRAIN_SECONDS'] == 60.0
+    with pytest.raises(main.UsageError, match='HIDE_VELOCITY=True'):
+        main.parse_flags(['POLICY=cnn', 'HIDE_VELOCITY=True'])
+    with pytest.raises(main.UsageError, match='RENDER_MODE=human'):
+        main.parse_flags(['POLICY=cnn', 'RENDER_MODE=human'])

@@ -306,7 +306,7 @@ def test_a_run_ends_with_a_summary(tiny, tmp_path):
     assert summary[1].endswith('s of training') and 'env steps in' in summary[1]
     assert 'test episodes: does NOT meet the threshold of -110' in summary[2] or \
         'test episodes: meets the threshold of -110' in summary[2]
-    assert summary[3] == f'  files written: {tmp_path}/m.pth'
+    assert summary[3] == f'  files written: {tmp_path}/m.pth, model/training_log.csv, model/learning_curve.png'
 
 
 def test_a_diverging_run_stops_with_one_line_and_keeps_a_finite_checkpoint(tiny, tmp_path):
@@ -329,3 +329,109 @@ def test_an_unwritable_output_folder_is_refused_before_any_work(tiny, tmp_path, 
     assert result.returncode == 2 and result.stderr.startswith(f'main.py: error: {flag}=')
     assert 'cannot write in' in result.stderr and 'Training on' not in result.stdout
     assert sorted(os.listdir(tmp_path)) == ['a_file']
+
+
+def interrupted_and_resumed(config, path, at_evaluation):
+    """Trains until the at_evaluation-th evaluation, then Ctrl-C; resumes from the checkpoint
+    that the Ctrl-C saved in a new trainer, and trains it to the end."""
+    first = main.build_trainer(config, torch.device('cpu'))
+
+    def press_ctrl_c(record):
+        if len(first.history) == at_evaluation:
+            signal.raise_signal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        first.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'], 1e9, save_model=True,
+                    quiet=True, on_evaluation=press_ctrl_c)
+    main.close_envs(first.envs)
+    resumed = main.build_trainer({**config, 'RESUME': True}, torch.device('cpu'))
+    resumed.load_checkpoint(path)
+    assert resumed.env_steps == first.env_steps and 0 < resumed.env_steps
+    resumed.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'], 1e9, save_model=False, quiet=True)
+    main.close_envs(resumed.envs)
+    return resumed
+
+
+@pytest.mark.parametrize('variant', [[], ['POLICY=lstm', 'HIDE_VELOCITY=True'],
+                                     ['ENV_ID=MountainCarContinuous-v0', 'EVAL_GIVE_UP=False']],
+                         ids=['mlp', 'lstm', 'gaussian'])
+def test_a_resumed_run_ends_where_the_uninterrupted_run_ends(tiny, tmp_path, variant):
+    path = str(tmp_path / 'm.pth')
+    args = [*tiny, *variant, 'TRAINING_EPISODES=40', 'TRAIN_TIME_LIMIT=500', f'MODEL_PATH={path}']
+    whole = tiny_trainer(args)
+    resumed = interrupted_and_resumed(main.parse_flags(args), path, at_evaluation=2)
+    assert (resumed.env_steps, resumed.episode, resumed.updates) == \
+        (whole.env_steps, whole.episode, whole.updates)
+    assert torch.equal(params_of(resumed.policy_network), params_of(whole.policy_network))
+    assert torch.equal(params_of(resumed.average_policy), params_of(whole.average_policy))
+    # the same evaluations, on the same fresh validation seeds
+    assert [(r['first_seed'], r['returns']) for r in resumed.history] == \
+        [(r['first_seed'], r['returns']) for r in whole.history]
+
+
+def test_stale_temporary_files_of_a_killed_run_are_removed(tiny, tmp_path):
+    import subprocess
+    import sys
+    dead = subprocess.Popen([sys.executable, '-c', 'pass'])
+    dead.wait()                                          # a process id that has ended
+    stale = tmp_path / f'.m.tmp{dead.pid}.pth'
+    live = tmp_path / f'.m.tmp{os.getpid()}.pth'         # a writer still running: left alone
+    other = tmp_path / f'.other.tmp{dead.pid}.pth'       # not a temporary of MODEL_PATH
+    for f in (stale, live, other):
+        f.write_bytes(b'half a checkpoint')
+    result = run_main([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert not stale.exists() and live.exists() and other.exists()
+    main.load_policy(str(tmp_path / 'm.pth'))
+
+
+def test_the_training_log_has_a_row_per_update_and_a_resume_appends(tiny, tmp_path):
+    import csv
+    model, log = tmp_path / 'm.pth', tmp_path / 'model' / 'training_log.csv'
+    result = run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    with open(log) as f:
+        rows = list(csv.DictReader(f))
+    checkpoint = torch.load(model, weights_only=True)
+    assert tuple(rows[0]) == main.TrainingLog.COLUMNS
+    assert len(rows) == checkpoint['updates']                  # one row per update
+    assert [int(r['updates']) for r in rows] == list(range(1, len(rows) + 1))
+    assert all(-1 <= float(r['return']) / float(r['length']) <= -1 for r in rows)   # r_t = -1
+    evaluations = [r for r in rows if r['eval_mean']]
+    assert len(evaluations) == len(checkpoint['history'])
+    assert [float(r['eval_mean']) for r in evaluations] == \
+        pytest.approx([h['mean'] for h in checkpoint['history']], abs=1e-4)
+    # a row cut short by a kill is dropped, and a resumed run appends after the checkpoint's rows
+    with open(log, 'a') as f:
+        f.write('123456789,4,1,0.5,-3')
+    result = run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False', 'RESUME=True',
+                       'TRAINING_EPISODES=32'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    with open(log) as f:
+        resumed = list(csv.DictReader(f))
+    assert resumed[:len(rows)] == rows
+    assert len(resumed) == torch.load(model, weights_only=True)['updates']
+    steps = [int(r['env_steps']) for r in resumed]
+    assert steps == sorted(steps) and '123456789' not in log.read_text()
+
+
+def test_the_learning_curve_is_a_real_image(tiny, tmp_path):
+    result = run_main([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False',
+                       f'CURVE_PATH={tmp_path}/curve.png'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    image = imageio.imread(tmp_path / 'curve.png')
+    assert image.shape[0] > 400 and image.shape[1] > 400 and image.std() > 10   # a drawing, not blank
+
+
+def test_the_progress_output_is_plain_lines_when_not_a_terminal(tiny, tmp_path):
+    result = run_main([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    lines = [line for line in result.stdout.splitlines() if line.startswith('steps ')]
+    assert lines and '\r' not in result.stdout and '\r' not in result.stderr
+    assert all('eval ' in line for line in lines)          # one line per evaluation
+
+
+def test_a_gif_video(tiny, tmp_path):
+    result = run_main([*tiny, f'MODEL_PATH={tmp_path}/m.pth', f'VIDEO_PATH={tmp_path}/car.gif'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    frames = imageio.mimread(tmp_path / 'car.gif')
+    assert len(frames) > 50 and frames[0].shape[:2] == (200, 300)
