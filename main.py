@@ -41,6 +41,7 @@ import torch.optim as optim
 from optuna.trial import TrialState
 from torch.distributions import Categorical, Independent, Normal
 
+
 # ==========================================================================================
 # 4.1 Setting up the environment and hyperparameters: the flags
 # Edit them here, or override any of them for one run:  python main.py NAME=value ...
@@ -111,6 +112,10 @@ HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker
 VALIDATION_SEED = 1_000_000   # periodic evaluations during training and Optuna's objective
 TEST_SEED = 2_000_000         # the final evaluation of a run
 
+# Every name above in capitals is a flag: `python main.py NAME=value` overrides it for one run,
+# and `python main.py --help` lists it with the comment on its line. Nothing below is a flag.
+FLAGS = [name for name in globals() if name.isupper()]
+
 # The flags above are for the feed-forward policy on MountainCar-v0. For another ENV_ID or POLICY
 # these replace them, unless given on the command line. MountainCarContinuous-v0 (the Gaussian
 # policy): its rewards are not all -1, so an evaluation cannot give up early; its best policies
@@ -138,18 +143,17 @@ FRAME_STACK = 2
 UPDATE_CHUNK = 4096
 
 
-class UsageError(Exception):
-    """Bad input from the user: main() prints it on one line and exits with status 2."""
-
-
-class TrainingDiverged(Exception):
-    """A loss or a weight became NaN or inf: main() prints it on one line and exits with status 3;
-    an Optuna trial that raises it is marked FAIL and the study goes on."""
-
-
 # ==========================================================================================
-# 3.1 / 4.2 The policy network (and the value network that serves as its baseline)
+# 3.1 / 4.2 The policy network, and the value network that serves as its baseline
 # ==========================================================================================
+
+
+def init_weights(m):
+    """3.1.3: Xavier (Glorot) uniform weights and zero biases for every linear layer."""
+    if isinstance(m, nn.Linear):
+        nn.init.xavier_uniform_(m.weight)
+        nn.init.constant_(m.bias, 0)
+
 
 class ObservationScaler(nn.Module):
     """Maps each observation feature from [low, high] to [-1, 1].
@@ -180,13 +184,6 @@ def make_scaler(state_dim, obs_low=None, obs_high=None, hide_velocity=False):
     return ObservationScaler(np.asarray(obs_low), np.asarray(obs_high), hide_velocity)
 
 
-def init_weights(m):
-    """3.1.3: Xavier (Glorot) uniform weights and zero biases for every linear layer."""
-    if isinstance(m, nn.Linear):
-        nn.init.xavier_uniform_(m.weight)
-        nn.init.constant_(m.bias, 0)
-
-
 class Policy(nn.Module):
     """What REINFORCE and the evaluation ask of a policy network, besides distribution() and
     sample(): start(n) before stepping n envs, forget(i) when env i starts a new episode, and
@@ -202,16 +199,6 @@ class Policy(nn.Module):
 
     def greedy(self, x):
         return self.distribution(x).mode
-
-
-def sample_categorical(action_probs, rng):
-    """a ~ Categorical(action_probs) for every row, by inverse-CDF sampling with u ~ U(0, 1): a is
-    the first action with P(A <= a) >= u, that is the number of actions before it whose
-    cumulative probability is below u. The last action's cumulative probability (1, up to
-    rounding) is left out, so rounding can never give an action past the last. numpy does this
-    in a quarter of the time that Categorical.sample (torch.multinomial) takes on a batch of 32."""
-    u = rng.random((len(action_probs), 1))
-    return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
 
 
 class PolicyNetwork(Policy):
@@ -248,6 +235,45 @@ class PolicyNetwork(Policy):
     def sample(self, x, rng):
         """a ~ pi(.|s) for a batch of states, as a numpy array: the collection loop's one call."""
         return sample_categorical(self(x).cpu().numpy(), rng)
+
+
+def sample_categorical(action_probs, rng):
+    """a ~ Categorical(action_probs) for every row, by inverse-CDF sampling with u ~ U(0, 1): a is
+    the first action with P(A <= a) >= u, that is the number of actions before it whose
+    cumulative probability is below u. The last action's cumulative probability (1, up to
+    rounding) is left out, so rounding can never give an action past the last. numpy does this
+    in a quarter of the time that Categorical.sample (torch.multinomial) takes on a batch of 32."""
+    u = rng.random((len(action_probs), 1))
+    return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
+
+
+class ValueNetwork(nn.Module):
+    """V(s; w) ~ E[G_t | s_t = s] / RETURN_SCALE: the baseline b(s) of REINFORCE with baseline.
+
+    Not in the article. Subtracting any b(s) leaves the policy gradient unbiased, because
+    E[grad log pi(a|s) * b(s)] = b(s) * grad sum_a pi(a|s) = 0, and a good one (the expected
+    return) removes most of the variance: what is left says whether an action did better or
+    worse than usual from that state.
+    """
+
+    def __init__(self, state_dim, hidden_dim=128, obs_low=None, obs_high=None):
+        super().__init__()
+        self.scale = make_scaler(state_dim, obs_low, obs_high)
+        self.fc1 = nn.Linear(state_dim, hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
+        self.fc3 = nn.Linear(hidden_dim, 1)
+        self.apply(init_weights)
+
+    def forward(self, x):
+        x = torch.relu(self.fc1(self.scale(x)))
+        x = torch.relu(self.fc2(x))
+        return self.fc3(x).squeeze(-1)
+
+
+# ==========================================================================================
+# 3.1.1 / 3.1.2 The article's other policy networks (the default run uses none of them)
+# Each gives REINFORCE what PolicyNetwork gives: distribution() and sample().
+# ==========================================================================================
 
 
 class ContinuousPolicyNetwork(PolicyNetwork):
@@ -331,16 +357,6 @@ class RNNPolicyNetwork(Policy):
         return self.step(x).mode
 
 
-def frame_encoder(frame_shape, hidden_dim):
-    """Two convolutions and a linear layer, from a stack of frames (uint8, 0..255) to hidden_dim
-    features: the convolutions find the car and how it moved between the frames."""
-    n_frames, height, width = frame_shape
-    conv = nn.Sequential(nn.Conv2d(n_frames, 16, kernel_size=8, stride=4), nn.ReLU(),
-                         nn.Conv2d(16, 32, kernel_size=4, stride=2), nn.ReLU(), nn.Flatten())
-    n_features = conv(torch.zeros(1, *frame_shape)).shape[1]
-    return nn.Sequential(conv, nn.Linear(n_features, hidden_dim), nn.ReLU())
-
-
 class CNNPolicyNetwork(PolicyNetwork):
     """3.1.1: pi(a|frames; theta), a convolutional network over the env's own rendered frames,
     the last FRAME_STACK of them, gray and 8 times smaller (make_env(frames=True)): one frame
@@ -358,27 +374,14 @@ class CNNPolicyNetwork(PolicyNetwork):
         return self.fc(self.encoder(x.float() / 255))
 
 
-class ValueNetwork(nn.Module):
-    """V(s; w) ~ E[G_t | s_t = s] / RETURN_SCALE: the baseline b(s) of REINFORCE with baseline.
-
-    Not in the article. Subtracting any b(s) leaves the policy gradient unbiased, because
-    E[grad log pi(a|s) * b(s)] = b(s) * grad sum_a pi(a|s) = 0, and a good one (the expected
-    return) removes most of the variance: what is left says whether an action did better or
-    worse than usual from that state.
-    """
-
-    def __init__(self, state_dim, hidden_dim=128, obs_low=None, obs_high=None):
-        super().__init__()
-        self.scale = make_scaler(state_dim, obs_low, obs_high)
-        self.fc1 = nn.Linear(state_dim, hidden_dim)
-        self.fc2 = nn.Linear(hidden_dim, hidden_dim)
-        self.fc3 = nn.Linear(hidden_dim, 1)
-        self.apply(init_weights)
-
-    def forward(self, x):
-        x = torch.relu(self.fc1(self.scale(x)))
-        x = torch.relu(self.fc2(x))
-        return self.fc3(x).squeeze(-1)
+def frame_encoder(frame_shape, hidden_dim):
+    """Two convolutions and a linear layer, from a stack of frames (uint8, 0..255) to hidden_dim
+    features: the convolutions find the car and how it moved between the frames."""
+    n_frames, height, width = frame_shape
+    conv = nn.Sequential(nn.Conv2d(n_frames, 16, kernel_size=8, stride=4), nn.ReLU(),
+                         nn.Conv2d(16, 32, kernel_size=4, stride=2), nn.ReLU(), nn.Flatten())
+    n_features = conv(torch.zeros(1, *frame_shape)).shape[1]
+    return nn.Sequential(conv, nn.Linear(n_features, hidden_dim), nn.ReLU())
 
 
 class CNNValueNetwork(nn.Module):
@@ -397,6 +400,7 @@ class CNNValueNetwork(nn.Module):
 # ==========================================================================================
 # 3.2 The reward function: discounted rewards
 # ==========================================================================================
+
 
 def compute_discounted_rewards(rewards, gamma, final_value=0.0):
     """3.2.2: the return G_t = sum_k gamma^k r_{t+k} for every step, in one backward pass.
@@ -417,6 +421,7 @@ def compute_discounted_rewards(rewards, gamma, final_value=0.0):
 # 3.3 / 4.3 The REINFORCE algorithm
 # ==========================================================================================
 
+
 @dataclass
 class Episode:
     """One finished episode: observations s_t, actions a_t, rewards r_t, and how it ended."""
@@ -428,42 +433,6 @@ class Episode:
     first_update: int         # policy updates made before its first step (its lag is counted from it)
 
 
-class EpisodeRecorder:
-    """The steps of one episode in progress, kept as packed float32 (no Python object per step),
-    so that an episode of tens of thousands of steps costs kilobytes, not megabytes."""
-
-    def __init__(self, first_update, observation_space, continuous=False):
-        self.first_update = first_update
-        self.observation_space = observation_space
-        self.continuous = continuous
-        # a state is float32 features; a stack of frames (POLICY='cnn'), uint8 pixels
-        self.observations = array.array('B' if observation_space.dtype == np.uint8 else 'f')
-        self.actions = array.array('f' if continuous else 'q')
-        self.rewards = array.array('f')
-        # a discrete action is one int; a continuous one, a list of floats
-        self.add_action = self.actions.extend if continuous else self.actions.append
-
-    def add(self, observation, action, reward):
-        self.observations.frombytes(observation.tobytes())   # the features or pixels, as they are
-        self.add_action(action)
-        self.rewards.append(reward)
-
-    def finish(self, terminated, final_observation):
-        if self.continuous:
-            actions = np.frombuffer(self.actions, dtype=np.float32).reshape(len(self.rewards), -1)
-        else:
-            actions = np.frombuffer(self.actions, dtype=np.int64)
-        return Episode(
-            observations=np.frombuffer(self.observations, dtype=self.observation_space.dtype)
-            .reshape(-1, *self.observation_space.shape),
-            actions=actions,
-            rewards=np.frombuffer(self.rewards, dtype=np.float32),
-            terminated=terminated,
-            final_observation=final_observation,
-            first_update=self.first_update,
-        )
-
-
 def reinforce_loss(policy_network, observations, actions, advantages, entropy_coef, lengths=None):
     """The loss whose gradient is minus the REINFORCE estimate (3.3.1), and the mean entropy.
 
@@ -473,30 +442,6 @@ def reinforce_loss(policy_network, observations, actions, advantages, entropy_co
     log_prob = pi.log_prob(actions)            # log pi(a_t|s_t)
     entropy = pi.entropy().mean()
     return -(log_prob * advantages).mean() - entropy_coef * entropy, entropy
-
-
-def explained_variance(returns, baseline, has_baseline=True):
-    """1 - Var(G - b) / Var(G): the share of the returns' variance that the baseline explains
-    (1: all of it, 0: no better than their mean, below 0: worse)."""
-    if not has_baseline or len(returns) < 2 or returns.var() == 0:
-        return float('nan')
-    return float(1 - (returns - baseline).var() / returns.var())
-
-
-def chunks(lengths, device):
-    """The steps of whole episodes laid end to end, in groups of at most UPDATE_CHUNK steps (a
-    longer episode is a group of its own): each group's indices, its episodes' lengths, and its
-    share of all the steps (the weights that make the groups' mean losses add up to the batch's)."""
-    groups = [[]]
-    for length in lengths:
-        if groups[-1] and sum(groups[-1]) + length > UPDATE_CHUNK:
-            groups.append([])
-        groups[-1].append(length)
-    n, start = sum(lengths), 0
-    for group in groups:
-        size = sum(group)
-        yield torch.arange(start, start + size, device=device), group, size / n
-        start += size
 
 
 class REINFORCE:
@@ -531,160 +476,7 @@ class REINFORCE:
         self.observations = None   # the current observation of every env
         self.recorders = None      # the episode in progress in every env
 
-    # --- collecting episodes -------------------------------------------------------------
-
-    def start_envs(self):
-        seed = self.config['SEED']
-        self.observations = np.stack(
-            [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(self.envs)])
-        self.recorders = [self.new_recorder() for _ in self.envs]
-        self.policy_network.start(len(self.envs))
-
-    def new_recorder(self):
-        return EpisodeRecorder(self.updates, self.envs[0].observation_space, self.continuous)
-
-    @torch.inference_mode()   # no autograd bookkeeping: cheaper than no_grad on a batch of a few
-    def sample_actions(self, observations):
-        """a_t ~ pi(.|s_t) for every env at once: one forward pass for all of them."""
-        return self.policy_network.sample(torch.from_numpy(observations).to(self.device), self.rng)
-
-    def collect_episodes(self, n_episodes, max_steps=None, max_env_steps=float('inf')):
-        """Steps all envs in lockstep until n_episodes have finished, or fewer that hold
-        max_steps steps in all, and returns them.
-
-        Returns fewer once the step budget max_env_steps is spent (Monte Carlo needs whole
-        episodes, so the unfinished ones are never used for an update).
-
-        Each env starts a new episode as soon as its last one ends, so no env waits for the
-        slowest (early episodes are long-tailed: a random walk takes 45k steps on average).
-        Episodes still running when the batch is full carry on into the next batch; their
-        first steps were sampled by a policy one or more updates older (the progress line's
-        lag), a departure from strict on-policy sampling that we accept to keep every env busy.
-        """
-        if self.observations is None:
-            self.start_envs()
-        finished, finished_steps = [], 0
-        while (len(finished) < n_episodes and (max_steps is None or finished_steps < max_steps)
-               and self.env_steps < max_env_steps):
-            actions = self.sample_actions(self.observations).tolist()  # plain ints step faster
-            for i, (env, action, recorder) in enumerate(zip(self.envs, actions, self.recorders)):
-                next_observation, reward, terminated, truncated, _ = env.step(action)
-                recorder.add(self.observations[i], action, reward)
-                # The article ended episodes on `terminated` only; `truncated` ends them too.
-                if terminated or truncated:
-                    finished.append(recorder.finish(terminated, next_observation))
-                    finished_steps += len(recorder.actions)
-                    self.recorders[i] = self.new_recorder()
-                    self.policy_network.forget(i)   # a recurrent policy's memory of env i
-                    next_observation, _ = env.reset()
-                self.observations[i] = next_observation
-            self.env_steps += len(self.envs)
-        return finished
-
-    # --- the update ----------------------------------------------------------------------
-
-    def update_policy(self, episodes):
-        """One gradient step of the policy (and of the baseline) on a batch of episodes."""
-        observations = torch.from_numpy(np.concatenate([e.observations for e in episodes]))
-        actions = torch.from_numpy(np.concatenate([e.actions for e in episodes]))
-        final_values = self.final_values(episodes)
-        returns = torch.from_numpy(np.concatenate(
-            [compute_discounted_rewards(e.rewards.tolist(), self.gamma, v)
-             for e, v in zip(episodes, final_values)]))
-        observations, actions, returns = (x.to(self.device) for x in (observations, actions, returns))
-
-        self.optimizer.zero_grad()
-        self.value_optimizer.zero_grad()
-        lengths = [len(e.rewards) for e in episodes]
-        baseline, value_loss = self.fit_baseline(observations, returns, lengths)
-        advantages = self.compute_advantages(returns, baseline)
-        if self.config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
-            # Every episode was cut before the goal: the returns differ only by noise, which
-            # standardising would blow up to full-size steps that push pi anywhere (a run drifted
-            # off uniform that way and never reached the goal again). The entropy bonus alone
-            # pulls pi back toward uniform, whose random walk does reach the goal.
-            advantages = torch.zeros_like(advantages)
-        # The article kept the autograd graph of every step of an episode alive until its end.
-        # We recompute log pi(a_t|s_t) here in chunks: memory no longer grows with episode length,
-        # and the gradients add up to those of the whole batch.
-        entropy, loss = 0.0, 0.0
-        for chunk, chunk_lengths, weight in chunks(lengths, self.device):
-            policy_loss, chunk_entropy = reinforce_loss(self.policy_network, observations[chunk],
-                                                        actions[chunk], advantages[chunk],
-                                                        self.config['ENTROPY_COEF'], chunk_lengths)
-            (policy_loss * weight).backward()
-            entropy += chunk_entropy.item() * weight
-            loss += policy_loss.item() * weight
-        self.check_finite('policy loss', loss)
-        self.optimizer.step()
-        self.check_finite('policy weights', self.policy_network)
-        self.update_average_policy()
-        if self.config['BASELINE']:
-            self.value_optimizer.step()
-            self.check_finite('value weights', self.value_network)
-        # The lag: how many updates older than this one the policy was that began each episode.
-        lag = np.mean([self.updates - e.first_update for e in episodes])
-        self.updates += 1
-        return {'entropy': entropy, 'lag': lag, 'value_loss': value_loss,
-                'explained_variance': explained_variance(returns, baseline, self.config['BASELINE'])}
-
-    def check_finite(self, what, value):
-        """Stops the run before NaN or inf weights can reach an evaluation or the checkpoint."""
-        if isinstance(value, nn.Module):
-            finite = all(torch.isfinite(p).all() for p in value.parameters())
-        else:
-            finite = np.isfinite(value)
-        if not finite:
-            raise TrainingDiverged(
-                f"training diverged at env step {self.env_steps:,} (update {self.updates + 1}): "
-                f"the {what} became NaN or inf; a lower LEARNING_RATE or VALUE_LEARNING_RATE "
-                f"usually cures it (MODEL_PATH keeps the last good checkpoint)")
-
-    @torch.no_grad()
-    def update_average_policy(self):
-        for average, theta in zip(self.average_policy.parameters(), self.policy_network.parameters()):
-            average.lerp_(theta, self.config['POLICY_AVERAGE'])   # avg <- avg + w * (theta - avg)
-
-    @torch.no_grad()
-    def final_values(self, episodes):
-        """G_T of every episode: 0 where it reached the goal (nothing more to earn), and where
-        the training time limit cut it, V(s_T), the return expected from the state it was cut
-        in. A time limit is not the end of the task: counting the missing tail as 0 made the
-        last few hundred steps before every cut look nearly free, and early on most are cut."""
-        values = [0.0] * len(episodes)
-        cut = [i for i, e in enumerate(episodes) if not e.terminated]
-        if self.config['BOOTSTRAP_CUT'] and self.config['BASELINE'] and cut:
-            states = torch.from_numpy(np.stack([episodes[i].final_observation for i in cut]))
-            v = self.value_network(states.to(self.device)) * self.config['RETURN_SCALE']
-            for i, value in zip(cut, v.tolist()):
-                values[i] = value
-        return values
-
-    def fit_baseline(self, observations, returns, lengths):
-        """b(s_t) = V(s_t) * RETURN_SCALE for every step (zero without a baseline), and the
-        gradient of the least-squares loss mean_t (V(s_t) - G_t / RETURN_SCALE)^2, and that loss."""
-        baseline, total_loss = torch.zeros_like(returns), float('nan')
-        if self.config['BASELINE']:
-            total_loss = 0.0
-            for chunk, _, weight in chunks(lengths, self.device):
-                value = self.value_network(observations[chunk])
-                value_loss = ((value - returns[chunk] / self.config['RETURN_SCALE']) ** 2).mean()
-                self.check_finite('value loss', value_loss.item())
-                (value_loss * weight).backward()
-                baseline[chunk] = value.detach() * self.config['RETURN_SCALE']
-                total_loss += value_loss.item() * weight
-        return baseline, total_loss
-
-    def compute_advantages(self, returns, baseline):
-        advantages = returns - baseline   # A_t = G_t - b(s_t)
-        if self.config['NORMALIZE_ADVANTAGES'] and len(advantages) > 1:
-            # A_t <- (A_t - mean(A)) / std(A), across the whole batch: the article standardised
-            # within one episode, which for MountainCar's constant -1 rewards leaves a signal
-            # that depends only on the time step t.
-            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        return advantages
-
-    # --- the training loop ---------------------------------------------------------------
+    # --- the training loop -------------------------------------------------------------------
 
     def train(self, max_episodes, max_env_steps, max_seconds, save_model=True, quiet=False,
               on_evaluation=None, log=None):
@@ -762,19 +554,6 @@ class REINFORCE:
                     break
         return self.history
 
-    def log_row(self, episodes, stats, seconds, result):
-        """The training log's row for this update (TrainingLog.COLUMNS)."""
-        row = {'env_steps': self.env_steps, 'episodes': self.episode, 'updates': self.updates,
-               'seconds': round(seconds, 3),
-               'return': np.mean([e.rewards.sum() for e in episodes]),
-               'length': np.mean([len(e.rewards) for e in episodes]),
-               'success': np.mean([e.terminated for e in episodes]),
-               **{k: stats[k] for k in ('entropy', 'value_loss', 'explained_variance', 'lag')}}
-        if result is not None:
-            row.update(eval_mean=result['mean'], eval_std=result['std'],
-                       eval_success=result['success'], eval_complete=result['complete'])
-        return row
-
     def next_evaluation_step(self):
         """The next multiple of EVAL_INTERVAL: runs with other batch sizes evaluate at the same
         points (the first update after each), which is where an Optuna pruner compares them."""
@@ -805,7 +584,173 @@ class REINFORCE:
                             f"({stop:g}); on {self.config['CONFIRM_EPISODES']} fresh seeds {found}")
         return confirmation['mean'] >= stop
 
-    # --- checkpoints ---------------------------------------------------------------------
+    def log_row(self, episodes, stats, seconds, result):
+        """The training log's row for this update (TrainingLog.COLUMNS)."""
+        row = {'env_steps': self.env_steps, 'episodes': self.episode, 'updates': self.updates,
+               'seconds': round(seconds, 3),
+               'return': np.mean([e.rewards.sum() for e in episodes]),
+               'length': np.mean([len(e.rewards) for e in episodes]),
+               'success': np.mean([e.terminated for e in episodes]),
+               **{k: stats[k] for k in ('entropy', 'value_loss', 'explained_variance', 'lag')}}
+        if result is not None:
+            row.update(eval_mean=result['mean'], eval_std=result['std'],
+                       eval_success=result['success'], eval_complete=result['complete'])
+        return row
+
+    # --- collecting episodes -----------------------------------------------------------------
+
+    def start_envs(self):
+        seed = self.config['SEED']
+        self.observations = np.stack(
+            [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(self.envs)])
+        self.recorders = [self.new_recorder() for _ in self.envs]
+        self.policy_network.start(len(self.envs))
+
+    def new_recorder(self):
+        return EpisodeRecorder(self.updates, self.envs[0].observation_space, self.continuous)
+
+    @torch.inference_mode()   # no autograd bookkeeping: cheaper than no_grad on a batch of a few
+    def sample_actions(self, observations):
+        """a_t ~ pi(.|s_t) for every env at once: one forward pass for all of them."""
+        return self.policy_network.sample(torch.from_numpy(observations).to(self.device), self.rng)
+
+    def collect_episodes(self, n_episodes, max_steps=None, max_env_steps=float('inf')):
+        """Steps all envs in lockstep until n_episodes have finished, or fewer that hold
+        max_steps steps in all, and returns them.
+
+        Returns fewer once the step budget max_env_steps is spent (Monte Carlo needs whole
+        episodes, so the unfinished ones are never used for an update).
+
+        Each env starts a new episode as soon as its last one ends, so no env waits for the
+        slowest (early episodes are long-tailed: a random walk takes 45k steps on average).
+        Episodes still running when the batch is full carry on into the next batch; their
+        first steps were sampled by a policy one or more updates older (the progress line's
+        lag), a departure from strict on-policy sampling that we accept to keep every env busy.
+        """
+        if self.observations is None:
+            self.start_envs()
+        finished, finished_steps = [], 0
+        while (len(finished) < n_episodes and (max_steps is None or finished_steps < max_steps)
+               and self.env_steps < max_env_steps):
+            actions = self.sample_actions(self.observations).tolist()  # plain ints step faster
+            for i, (env, action, recorder) in enumerate(zip(self.envs, actions, self.recorders)):
+                next_observation, reward, terminated, truncated, _ = env.step(action)
+                recorder.add(self.observations[i], action, reward)
+                # The article ended episodes on `terminated` only; `truncated` ends them too.
+                if terminated or truncated:
+                    finished.append(recorder.finish(terminated, next_observation))
+                    finished_steps += len(recorder.actions)
+                    self.recorders[i] = self.new_recorder()
+                    self.policy_network.forget(i)   # a recurrent policy's memory of env i
+                    next_observation, _ = env.reset()
+                self.observations[i] = next_observation
+            self.env_steps += len(self.envs)
+        return finished
+
+    # --- the update --------------------------------------------------------------------------
+
+    def update_policy(self, episodes):
+        """One gradient step of the policy (and of the baseline) on a batch of episodes."""
+        observations = torch.from_numpy(np.concatenate([e.observations for e in episodes]))
+        actions = torch.from_numpy(np.concatenate([e.actions for e in episodes]))
+        final_values = self.final_values(episodes)
+        returns = torch.from_numpy(np.concatenate(
+            [compute_discounted_rewards(e.rewards.tolist(), self.gamma, v)
+             for e, v in zip(episodes, final_values)]))
+        observations, actions, returns = (x.to(self.device) for x in (observations, actions, returns))
+
+        self.optimizer.zero_grad()
+        self.value_optimizer.zero_grad()
+        lengths = [len(e.rewards) for e in episodes]
+        baseline, value_loss = self.fit_baseline(observations, returns, lengths)
+        advantages = self.compute_advantages(returns, baseline)
+        if self.config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
+            # Every episode was cut before the goal: the returns differ only by noise, which
+            # standardising would blow up to full-size steps that push pi anywhere (a run drifted
+            # off uniform that way and never reached the goal again). The entropy bonus alone
+            # pulls pi back toward uniform, whose random walk does reach the goal.
+            advantages = torch.zeros_like(advantages)
+        # The article kept the autograd graph of every step of an episode alive until its end.
+        # We recompute log pi(a_t|s_t) here in chunks: memory no longer grows with episode length,
+        # and the gradients add up to those of the whole batch.
+        entropy, loss = 0.0, 0.0
+        for chunk, chunk_lengths, weight in chunks(lengths, self.device):
+            policy_loss, chunk_entropy = reinforce_loss(self.policy_network, observations[chunk],
+                                                        actions[chunk], advantages[chunk],
+                                                        self.config['ENTROPY_COEF'], chunk_lengths)
+            (policy_loss * weight).backward()
+            entropy += chunk_entropy.item() * weight
+            loss += policy_loss.item() * weight
+        self.check_finite('policy loss', loss)
+        self.optimizer.step()
+        self.check_finite('policy weights', self.policy_network)
+        self.update_average_policy()
+        if self.config['BASELINE']:
+            self.value_optimizer.step()
+            self.check_finite('value weights', self.value_network)
+        # The lag: how many updates older than this one the policy was that began each episode.
+        lag = np.mean([self.updates - e.first_update for e in episodes])
+        self.updates += 1
+        return {'entropy': entropy, 'lag': lag, 'value_loss': value_loss,
+                'explained_variance': explained_variance(returns, baseline, self.config['BASELINE'])}
+
+    @torch.no_grad()
+    def final_values(self, episodes):
+        """G_T of every episode: 0 where it reached the goal (nothing more to earn), and where
+        the training time limit cut it, V(s_T), the return expected from the state it was cut
+        in. A time limit is not the end of the task: counting the missing tail as 0 made the
+        last few hundred steps before every cut look nearly free, and early on most are cut."""
+        values = [0.0] * len(episodes)
+        cut = [i for i, e in enumerate(episodes) if not e.terminated]
+        if self.config['BOOTSTRAP_CUT'] and self.config['BASELINE'] and cut:
+            states = torch.from_numpy(np.stack([episodes[i].final_observation for i in cut]))
+            v = self.value_network(states.to(self.device)) * self.config['RETURN_SCALE']
+            for i, value in zip(cut, v.tolist()):
+                values[i] = value
+        return values
+
+    def fit_baseline(self, observations, returns, lengths):
+        """b(s_t) = V(s_t) * RETURN_SCALE for every step (zero without a baseline), and the
+        gradient of the least-squares loss mean_t (V(s_t) - G_t / RETURN_SCALE)^2, and that loss."""
+        baseline, total_loss = torch.zeros_like(returns), float('nan')
+        if self.config['BASELINE']:
+            total_loss = 0.0
+            for chunk, _, weight in chunks(lengths, self.device):
+                value = self.value_network(observations[chunk])
+                value_loss = ((value - returns[chunk] / self.config['RETURN_SCALE']) ** 2).mean()
+                self.check_finite('value loss', value_loss.item())
+                (value_loss * weight).backward()
+                baseline[chunk] = value.detach() * self.config['RETURN_SCALE']
+                total_loss += value_loss.item() * weight
+        return baseline, total_loss
+
+    def compute_advantages(self, returns, baseline):
+        advantages = returns - baseline   # A_t = G_t - b(s_t)
+        if self.config['NORMALIZE_ADVANTAGES'] and len(advantages) > 1:
+            # A_t <- (A_t - mean(A)) / std(A), across the whole batch: the article standardised
+            # within one episode, which for MountainCar's constant -1 rewards leaves a signal
+            # that depends only on the time step t.
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        return advantages
+
+    @torch.no_grad()
+    def update_average_policy(self):
+        for average, theta in zip(self.average_policy.parameters(), self.policy_network.parameters()):
+            average.lerp_(theta, self.config['POLICY_AVERAGE'])   # avg <- avg + w * (theta - avg)
+
+    def check_finite(self, what, value):
+        """Stops the run before NaN or inf weights can reach an evaluation or the checkpoint."""
+        if isinstance(value, nn.Module):
+            finite = all(torch.isfinite(p).all() for p in value.parameters())
+        else:
+            finite = np.isfinite(value)
+        if not finite:
+            raise TrainingDiverged(
+                f"training diverged at env step {self.env_steps:,} (update {self.updates + 1}): "
+                f"the {what} became NaN or inf; a lower LEARNING_RATE or VALUE_LEARNING_RATE "
+                f"usually cures it (MODEL_PATH keeps the last good checkpoint)")
+
+    # --- checkpoints -------------------------------------------------------------------------
 
     def checkpoint(self):
         return {
@@ -854,6 +799,66 @@ class REINFORCE:
         restore_resume_state(self, checkpoint.get('resume_state'))
 
 
+class EpisodeRecorder:
+    """The steps of one episode in progress, kept as packed float32 (no Python object per step),
+    so that an episode of tens of thousands of steps costs kilobytes, not megabytes."""
+
+    def __init__(self, first_update, observation_space, continuous=False):
+        self.first_update = first_update
+        self.observation_space = observation_space
+        self.continuous = continuous
+        # a state is float32 features; a stack of frames (POLICY='cnn'), uint8 pixels
+        self.observations = array.array('B' if observation_space.dtype == np.uint8 else 'f')
+        self.actions = array.array('f' if continuous else 'q')
+        self.rewards = array.array('f')
+        # a discrete action is one int; a continuous one, a list of floats
+        self.add_action = self.actions.extend if continuous else self.actions.append
+
+    def add(self, observation, action, reward):
+        self.observations.frombytes(observation.tobytes())   # the features or pixels, as they are
+        self.add_action(action)
+        self.rewards.append(reward)
+
+    def finish(self, terminated, final_observation):
+        if self.continuous:
+            actions = np.frombuffer(self.actions, dtype=np.float32).reshape(len(self.rewards), -1)
+        else:
+            actions = np.frombuffer(self.actions, dtype=np.int64)
+        return Episode(
+            observations=np.frombuffer(self.observations, dtype=self.observation_space.dtype)
+            .reshape(-1, *self.observation_space.shape),
+            actions=actions,
+            rewards=np.frombuffer(self.rewards, dtype=np.float32),
+            terminated=terminated,
+            final_observation=final_observation,
+            first_update=self.first_update,
+        )
+
+
+def chunks(lengths, device):
+    """The steps of whole episodes laid end to end, in groups of at most UPDATE_CHUNK steps (a
+    longer episode is a group of its own): each group's indices, its episodes' lengths, and its
+    share of all the steps (the weights that make the groups' mean losses add up to the batch's)."""
+    groups = [[]]
+    for length in lengths:
+        if groups[-1] and sum(groups[-1]) + length > UPDATE_CHUNK:
+            groups.append([])
+        groups[-1].append(length)
+    n, start = sum(lengths), 0
+    for group in groups:
+        size = sum(group)
+        yield torch.arange(start, start + size, device=device), group, size / n
+        start += size
+
+
+def explained_variance(returns, baseline, has_baseline=True):
+    """1 - Var(G - b) / Var(G): the share of the returns' variance that the baseline explains
+    (1: all of it, 0: no better than their mean, below 0: worse)."""
+    if not has_baseline or len(returns) < 2 or returns.var() == 0:
+        return float('nan')
+    return float(1 - (returns - baseline).var() / returns.var())
+
+
 def progress_line(record, episodes, steps_per_second, stats):
     lengths = [len(e.rewards) for e in episodes] or [float('nan')]
     returns = [float(e.rewards.sum()) for e in episodes] or [float('nan')]
@@ -869,6 +874,7 @@ def progress_line(record, episodes, steps_per_second, stats):
 # ==========================================================================================
 # Evaluation and video: the standard env (200-step limit, its own reward), greedy actions
 # ==========================================================================================
+
 
 @torch.inference_mode()
 def greedy_actions(policy_network, observations, device):
@@ -946,122 +952,6 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
     return len(frames)
 
 
-# The best greedy mean return there is over MountainCar-v0's starts, about -97.7 (the figure
-# issue 7 quotes; main.py does not compute it): a curve's ceiling. None where we know of none.
-BEST_GREEDY_RETURN = {'MountainCar-v0': -97.7}
-
-
-class TrainingLog:
-    """LOG_PATH (model/training_log.csv): a row per update, and CURVE_PATH, the learning curve
-    drawn from the rows at every checkpoint (at most every CURVE_SECONDS) and at the end. A
-    resumed run keeps the rows up to its checkpoint and appends to them."""
-    COLUMNS = ('env_steps', 'episodes', 'updates', 'seconds', 'return', 'length', 'success',
-               'entropy', 'value_loss', 'explained_variance', 'lag',
-               'eval_mean', 'eval_std', 'eval_success', 'eval_complete')
-    CURVE_SECONDS = 10.0      # drawing takes ~0.1 s: a run that evaluates every second skips some
-
-    def __init__(self, path, curve_path, env_id, resume_at_step=None):
-        self.path, self.curve_path, self.env_id = path, curve_path, env_id
-        self.rows = read_training_log(path, resume_at_step) if resume_at_step is not None else []
-        self.seconds_before = self.rows[-1]['seconds'] if self.rows else 0.0
-        atomic_write(path, lambda f: f.write(csv_text(self.COLUMNS, self.rows).encode()))
-        self.file = open(path, 'a', newline='', encoding='utf-8')
-        self.writer = csv.DictWriter(self.file, self.COLUMNS)
-        self.drawn_at = 0.0
-
-    def add(self, row):
-        row = {**{c: '' for c in self.COLUMNS}, **row, 'seconds': self.seconds_before + row['seconds']}
-        self.writer.writerow(csv_fields(row))
-        self.rows.append(row)
-
-    def save(self, force=False):
-        self.file.flush()
-        if self.curve_path and (force or time.perf_counter() - self.drawn_at >= self.CURVE_SECONDS):
-            draw_learning_curve(self.rows, self.curve_path, self.env_id)
-            self.drawn_at = time.perf_counter()
-
-    def close(self):
-        if not self.file.closed:
-            self.save(force=True)
-            self.file.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
-def csv_text(columns, rows):
-    out = io.StringIO()
-    writer = csv.DictWriter(out, columns, lineterminator='\n')
-    writer.writeheader()
-    writer.writerows(csv_fields(row) for row in rows)
-    return out.getvalue()
-
-
-def csv_fields(row):
-    """A row's numbers as text, with 6 significant digits."""
-    return {k: f"{v:.6g}" if isinstance(v, (float, np.floating)) else v for k, v in row.items()}
-
-
-def read_training_log(path, up_to_step):
-    """The rows of a training log up to env step up_to_step (those a checkpoint there has seen),
-    as numbers; a row cut short by a kill, or rows past the checkpoint, are left out."""
-    if not os.path.isfile(path):
-        return []
-    with open(path, newline='', encoding='utf-8') as f:
-        rows = list(csv.DictReader(f))
-    kept = []
-    for row in rows:
-        if None in row.values() or not row['env_steps'].isdigit() or int(row['env_steps']) > up_to_step:
-            break
-        kept.append({k: int(v) if k in ('env_steps', 'episodes', 'updates') else
-                     (v == 'True' if k == 'eval_complete' and v else float(v) if v else '')
-                     for k, v in row.items()})
-    return kept
-
-
-def draw_learning_curve(rows, path, env_id):
-    """The greedy evaluations, and the training episodes' return and length, against env steps."""
-    import matplotlib                 # imported here: only a run that draws needs it
-    matplotlib.use('Agg')             # no display
-    import matplotlib.pyplot as plt
-    steps = np.array([r['env_steps'] for r in rows])
-    evaluated = [r for r in rows if r['eval_mean'] != '']
-    figure, (top, middle, bottom) = plt.subplots(3, 1, figsize=(8, 8), sharex=True,
-                                                 gridspec_kw={'height_ratios': [2, 1, 1]})
-    complete = [r for r in evaluated if r['eval_complete']]
-    given_up = [r for r in evaluated if not r['eval_complete']]
-    x = np.array([r['env_steps'] for r in complete])
-    mean = np.array([r['eval_mean'] for r in complete])
-    std = np.array([r['eval_std'] for r in complete])
-    top.plot(x, mean, 'o-', color='C0', markersize=3, label='greedy evaluation (mean +- std)')
-    top.fill_between(x, mean - std, mean + std, color='C0', alpha=0.2)
-    if given_up:
-        top.plot([r['env_steps'] for r in given_up], [r['eval_mean'] for r in given_up], 'v',
-                 color='C0', alpha=0.4, markersize=4, label='given up: below this')
-    threshold = reward_threshold(env_id)
-    if threshold is not None:
-        top.axhline(threshold, color='C2', linestyle='--', label=f"the env's threshold ({threshold:g})")
-    best = BEST_GREEDY_RETURN.get(env_id)
-    if best is not None:
-        top.axhline(best, color='C3', linestyle=':', label=f"best achievable (about {best:g})")
-    top.set_ylabel('greedy return')
-    top.set_title(f'REINFORCE on {env_id}')
-    top.legend(loc='lower right', fontsize=8)
-    middle.plot(steps, [r['return'] for r in rows], color='C1', linewidth=0.8)
-    middle.set_ylabel('training return')
-    bottom.plot(steps, [r['length'] for r in rows], color='C4', linewidth=0.8)
-    bottom.set_yscale('log')
-    bottom.set_ylabel('training length')
-    bottom.set_xlabel('env steps')
-    for axes in (top, middle, bottom):
-        axes.grid(alpha=0.3)
-    atomic_write(path, lambda f: figure.savefig(f, format='png', dpi=80, bbox_inches='tight'))
-    plt.close(figure)
-
-
 def show_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'):
     """RENDER_MODE='human': greedy episodes in a window."""
     env = make_env(env_id, render_mode='human')
@@ -1081,6 +971,7 @@ def show_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'):
 # ==========================================================================================
 # 4.4 Optimizing hyperparameters with Optuna
 # ==========================================================================================
+
 
 class Optimizer:
     """4.4: an Optuna study of the flags that matter most, shared by any number of workers.
@@ -1225,6 +1116,852 @@ class Optimizer:
                  f"left" if per_minute > 0 else ""), flush=True)
 
 
+def choose_hyperparameters(config, tuned_params=None):
+    """The config of the training run: the tuned flags of the study just run or of PARAMS_PATH
+    (LOAD_PARAMS=True) in place of the flags' own values, or the flags as they are."""
+    if tuned_params is not None:
+        params, source = tuned_params, 'the study just run'
+    elif config['LOAD_PARAMS']:
+        params, source = load_params(config['PARAMS_PATH'], config), config['PARAMS_PATH']
+    else:
+        print(f"Training with lr={config['LEARNING_RATE']:.3g}, gamma={config['GAMMA']:.5g} "
+              f"(from the flags)")
+        return config
+    print(f"Training with the tuned flags from {source}: {format_flags(params)}")
+    return {**config, **params}
+
+
+# ==========================================================================================
+# 4.5 Running the training process
+# ==========================================================================================
+
+
+def run(config):
+    """Does what the flags ask, and returns a summary dict (the benchmarks read it)."""
+    device, why = choose_device(config['DEVICE'], config['POLICY'])
+    print(f"Device: {device} ({why})")
+    if config['RENDER_MODE'] == 'human' and not has_display():
+        raise UsageError("RENDER_MODE=human: no display here (no DISPLAY or WAYLAND_DISPLAY, or "
+                         "SDL_VIDEODRIVER=dummy); use RENDER_MODE=None and watch the video at VIDEO_PATH")
+    # Check the files this run will read before doing any work.
+    if (not config['TRAIN'] and not config['FINETUNE']) or config['RESUME']:
+        read_checkpoint(config['MODEL_PATH'])
+    if config['LOAD_PARAMS'] and not config['FINETUNE']:
+        load_params(config['PARAMS_PATH'], config)
+    # ... and that the files it will write can be written, before hours of training.
+    for flag in files_written(config):
+        check_writable(flag, config[flag])
+        remove_stale_temporaries(config[flag])
+
+    tuned = None
+    if config['FINETUNE']:
+        tuned = Optimizer(config, device).optimize(config['FINETUNE_TRIALS'])
+        if not config['TRAIN']:
+            print(f"TRAIN=False: tuning only. Train with the tuned values: "
+                  f"python main.py LOAD_PARAMS=True PARAMS_PATH={config['PARAMS_PATH']}")
+            return {'config': plain_config(config), 'tuned': tuned}
+    summary = {'config': plain_config(config)}
+    if config['TRAIN']:
+        config = choose_hyperparameters(config, tuned)
+        trainer = build_trainer(config, device)
+        if config['RESUME']:
+            trainer.load_checkpoint(config['MODEL_PATH'])
+            print(f"Resuming from {config['MODEL_PATH']}: {trainer.episode:,} episodes, "
+                  f"{trainer.env_steps:,} steps")
+        print(f"Training on {config['NUM_ENVS']} x {config['ENV_ID']} "
+              f"(training time limit {config['TRAIN_TIME_LIMIT']} steps), "
+              f"an update per {config['EPISODES_PER_UPDATE']} episodes"
+              + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
+        started = time.perf_counter()
+        with open_training_log(config, trainer) as log:
+            summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
+                                               config['MAX_TRAIN_SECONDS'],
+                                               save_model=config['SAVE_MODEL'], log=log)
+        summary['train_seconds'] = time.perf_counter() - started
+        summary['env_steps'] = trainer.env_steps
+        close_envs(trainer.envs)
+        if config['SAVE_MODEL']:
+            print(f"Saved model to {config['MODEL_PATH']}")
+        policy = trainer.average_policy.eval()
+    else:
+        checkpoint = read_checkpoint(config['MODEL_PATH'])
+        policy = policy_from_checkpoint(checkpoint, config['MODEL_PATH']).to(device)
+        # evaluated on the env it was trained on, whatever ENV_ID says now
+        trained_on = checkpoint['config'].get('ENV_ID', config['ENV_ID'])
+        config = {**config, 'ENV_ID': trained_on}
+        print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {trained_on})")
+
+    result = evaluate_policy(policy, config['ENV_ID'], config['EVAL_EPISODES'], config['TEST_SEED'], device)
+    summary['evaluation'] = result
+    threshold = reward_threshold(config['ENV_ID'])
+    verdict = ("meets" if result['mean'] >= threshold else "does NOT meet")
+    print(f"Evaluation: greedy mean return {result['mean']:.2f} +- {result['std']:.2f} over "
+          f"{config['EVAL_EPISODES']} episodes (seeds {config['TEST_SEED']}..."
+          f"{config['TEST_SEED'] + config['EVAL_EPISODES'] - 1}), success {result['success']:.0%}: "
+          f"{verdict} the {config['ENV_ID']} threshold of {threshold:g}")
+    if config['RENDER_MODE'] == 'human':
+        show_policy(policy, config['ENV_ID'], 3, config['TEST_SEED'], device)
+    if config['SAVE_VIDEO']:
+        frames = record_video(policy, config['ENV_ID'], config['VIDEO_PATH'], config['TEST_SEED'], device)
+        summary['video_frames'] = frames
+        print(f"Saved video of one greedy episode ({frames} frames) to {config['VIDEO_PATH']}")
+    print_summary(config, summary, type(policy).__name__, verdict, threshold)
+    return summary
+
+
+def open_training_log(config, trainer):
+    """The TrainingLog at LOG_PATH (continued where the checkpoint stopped, with RESUME), or
+    none (LOG_PATH=None)."""
+    if config['LOG_PATH'] is None:
+        return contextlib.nullcontext(None)
+    return TrainingLog(config['LOG_PATH'], config['CURVE_PATH'], config['ENV_ID'],
+                       resume_at_step=trainer.env_steps if config['RESUME'] else None)
+
+
+def files_written(config):
+    """The flags naming the files this run writes (the study's own files aside)."""
+    writes = {'MODEL_PATH': config['TRAIN'] and config['SAVE_MODEL'],
+              'LOG_PATH': config['TRAIN'] and config['LOG_PATH'] is not None,
+              'CURVE_PATH': config['TRAIN'] and config['CURVE_PATH'] is not None,
+              'VIDEO_PATH': config['SAVE_VIDEO'], 'PARAMS_PATH': config['FINETUNE']}
+    return [flag for flag, on in writes.items() if on]
+
+
+def print_summary(config, summary, policy_name, verdict, threshold):
+    """The run in a few lines: what was trained, how long, how well, and the files written."""
+    defaults = default_config()
+    changed = [f"{k}={v}" for k, v in config.items() if k in defaults and v != defaults[k]]
+    files = [config[flag] for flag in files_written(config)]
+    result = summary['evaluation']
+    print("Summary:")
+    print(f"  {'trained' if config['TRAIN'] else 'evaluated'} {policy_name} on {config['ENV_ID']}; "
+          f"flags changed: {', '.join(changed) or 'none'}")
+    if config['TRAIN']:
+        print(f"  {summary['env_steps']:,} env steps in {summary['train_seconds']:.0f} s of training")
+    print(f"  greedy mean return {result['mean']:.2f} over {len(result['returns'])} test episodes: "
+          f"{verdict} the threshold of {threshold:g}")
+    print(f"  files written: {', '.join(files) or 'none'}")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ('-h', '--help', 'help') for a in argv):
+        print(help_text())
+        return 0
+    try:
+        run(parse_flags(argv))
+    except UsageError as e:
+        print(f"main.py: error: {e}", file=sys.stderr)
+        return 2
+    except TrainingDiverged as e:
+        print(f"main.py: error: {e}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
+# ==========================================================================================
+# Plumbing: flags, devices, envs, files, signals, the study's storage.
+# Nothing below is reinforcement learning; a first read can stop here.
+# ==========================================================================================
+
+
+class UsageError(Exception):
+    """Bad input from the user: main() prints it on one line and exits with status 2."""
+
+
+class TrainingDiverged(Exception):
+    """A loss or a weight became NaN or inf: main() prints it on one line and exits with status 3;
+    an Optuna trial that raises it is marked FAIL and the study goes on."""
+
+
+def flag_comments():
+    """NAME -> the comment on the flag's line at the top of this file, for every flag."""
+    with open(__file__, encoding='utf-8') as f:
+        source = f.read()
+    return {name: re.search(rf"^{name} = .*?# (.*)$", source, flags=re.M)[1] for name in FLAGS}
+
+
+def default_config():
+    """The flags as defined at the top of this file, as a dict NAME -> value."""
+    return {name: globals()[name] for name in FLAGS}
+
+
+def parse_value(name, text, default):
+    """Turns the text of NAME=text into the type of the flag's default."""
+    kind = OPTIONAL_FLAGS.get(name, type(default))
+    if text == 'None' and (name in OPTIONAL_FLAGS or default is None):
+        return None
+    try:
+        if kind is bool:
+            if text.lower() in ('true', '1', 'yes'):
+                return True
+            if text.lower() in ('false', '0', 'no'):
+                return False
+            raise ValueError
+        if kind is int:
+            return int(text.replace('_', ''))
+        if kind is float:
+            return float(text.replace('_', ''))
+        return text.strip("'\"")
+    except ValueError:
+        example = {bool: 'True or False', int: 'an integer', float: 'a number'}[kind]
+        raise UsageError(f"{name}={text}: expected {example}"
+                         + (" or None" if name in OPTIONAL_FLAGS else "")) from None
+
+
+def parse_flags(argv):
+    """The config for this run: the defaults, overridden by NAME=value arguments."""
+    config, given = default_config(), {}
+    for arg in argv:
+        name, sep, text = arg.partition('=')
+        if not sep:
+            raise UsageError(f"'{arg}': flags are given as NAME=value, e.g. TRAIN=False "
+                             "(python main.py --help lists them)")
+        if name not in config:
+            raise UsageError(f"unknown flag '{name}' (python main.py --help lists the flags)")
+        given[name] = parse_value(name, text, config[name])
+    for (flag, value), defaults in VARIANT_DEFAULTS.items():
+        if given.get(flag, config[flag]) == value:
+            config.update(defaults)
+    config.update(given)
+    check_config(config)
+    return config
+
+
+def check_config(config):
+    """Refuses values that would fail later, before any work is done."""
+    def require(ok, message):
+        if not ok:
+            raise UsageError(message)
+    require(config['RENDER_MODE'] in RENDER_MODES,
+            f"RENDER_MODE={config['RENDER_MODE']}: use None or 'human'")
+    require(config['DEVICE'] in DEVICES, f"DEVICE={config['DEVICE']}: use one of {', '.join(DEVICES)}")
+    require(0 < config['GAMMA'] <= 1, f"GAMMA={config['GAMMA']}: must be in (0, 1]")
+    require(0 < config['POLICY_AVERAGE'] <= 1,
+            f"POLICY_AVERAGE={config['POLICY_AVERAGE']}: must be in (0, 1]")
+    for name in ('LEARNING_RATE', 'VALUE_LEARNING_RATE', 'RETURN_SCALE'):
+        require(config[name] > 0, f"{name}={config[name]}: must be > 0")
+    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'EVAL_EPISODES', 'CONFIRM_EPISODES',
+                 'EVAL_INTERVAL', 'HIDDEN_DIM', 'TRAINING_EPISODES', 'MAX_ENV_STEPS', 'FINETUNE_TRIALS',
+                 'FINETUNE_STEPS', 'FINETUNE_SEEDS'):
+        require(config[name] >= 1, f"{name}={config[name]}: must be at least 1")
+    require(config['ENTROPY_COEF'] >= 0, f"ENTROPY_COEF={config['ENTROPY_COEF']}: must be >= 0")
+    require(config['MAX_TRAIN_SECONDS'] > 0, f"MAX_TRAIN_SECONDS={config['MAX_TRAIN_SECONDS']}: must be > 0")
+    require(config['TRAIN_TIME_LIMIT'] is None or config['TRAIN_TIME_LIMIT'] >= 1,
+            f"TRAIN_TIME_LIMIT={config['TRAIN_TIME_LIMIT']}: must be at least 1, or None")
+    require(config['UPDATE_STEPS'] is None or config['UPDATE_STEPS'] >= 1,
+            f"UPDATE_STEPS={config['UPDATE_STEPS']}: must be at least 1, or None")
+    require(config['SEED'] >= 0, f"SEED={config['SEED']}: must be >= 0")
+    require(config['FINETUNE_SEED'] >= 0, f"FINETUNE_SEED={config['FINETUNE_SEED']}: must be >= 0")
+    require(config['HEARTBEAT_SECONDS'] > 0,
+            f"HEARTBEAT_SECONDS={config['HEARTBEAT_SECONDS']}: must be > 0")
+    require(config['STORAGE'].endswith('.log') or '://' in config['STORAGE'],
+            f"STORAGE={hide_password(config['STORAGE'])}: use a path ending in .log (a journal file) "
+            "or a database URL such as postgresql://user:password@host/db")
+    try:
+        gym.spec(config['ENV_ID'])
+    except gym.error.Error:
+        raise UsageError(f"ENV_ID={config['ENV_ID']}: not a registered Gymnasium env") from None
+    require(config['ENV_ID'] in ENV_IDS, f"ENV_ID={config['ENV_ID']}: use one of {', '.join(ENV_IDS)}")
+    require(not config['EVAL_GIVE_UP'] or config['ENV_ID'] == 'MountainCar-v0',
+            "EVAL_GIVE_UP=True needs MountainCar-v0, where every reward is -1; use EVAL_GIVE_UP=False")
+    require(config['CURVE_PATH'] is None or config['LOG_PATH'] is not None,
+            f"CURVE_PATH={config['CURVE_PATH']}: the curve is drawn from the training log; "
+            "give a LOG_PATH, or CURVE_PATH=None")
+    require(config['INIT_STD'] > 0, f"INIT_STD={config['INIT_STD']}: must be > 0")
+    require(config['POLICY'] in POLICIES, f"POLICY={config['POLICY']}: use one of {', '.join(POLICIES)}")
+    require(config['POLICY'] != 'cnn' or not config['HIDE_VELOCITY'],
+            "HIDE_VELOCITY=True: for a policy that sees states; POLICY=cnn sees frames, use POLICY=lstm")
+    require(config['POLICY'] != 'cnn' or config['RENDER_MODE'] is None,
+            "RENDER_MODE=human: POLICY=cnn renders its frames off-screen; watch the video at VIDEO_PATH")
+    require(config['POLICY'] == 'mlp' or config['ENV_ID'] == 'MountainCar-v0',
+            f"POLICY={config['POLICY']}: written for MountainCar-v0's discrete actions; use POLICY=mlp")
+    check_seed_ranges(config)
+
+
+def check_seed_ranges(config):
+    """Training, validation and test episodes must never share a seed: an evaluation on a seed
+    that training used is not held out. Training env i of seed s starts from s * 1000 + i."""
+    last_study_seed = config['FINETUNE_SEED'] + config['FINETUNE_SEEDS'] - 1
+    ranges = {'SEED': (config['SEED'] * 1000, config['SEED'] * 1000 + config['NUM_ENVS']),
+              'FINETUNE_SEED': (config['FINETUNE_SEED'] * 1000,
+                                last_study_seed * 1000 + max(Optimizer.SEARCH_SPACE['NUM_ENVS'])),
+              'VALIDATION_SEED': (config['VALIDATION_SEED'],
+                                  config['VALIDATION_SEED'] + VALIDATION_SEEDS),
+              'TEST_SEED': (config['TEST_SEED'], config['TEST_SEED'] + config['EVAL_EPISODES'])}
+    names = list(ranges)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            if (a, b) == ('SEED', 'FINETUNE_SEED'):
+                continue        # two training ranges may share seeds: nothing is evaluated on them
+            (a_low, a_high), (b_low, b_high) = ranges[a], ranges[b]
+            if a_low < b_high and b_low < a_high:
+                raise UsageError(f"{a}={config[a]} and {b}={config[b]}: their episodes' seeds "
+                                 f"overlap ({a_low:,}..{a_high - 1:,} and {b_low:,}..{b_high - 1:,}); "
+                                 f"choose values whose ranges are apart")
+
+
+def help_text():
+    comments = flag_comments()
+    lines = ["usage: python main.py [NAME=value ...]", "",
+             "Trains REINFORCE on MountainCar-v0 (see README.md). Flags, with their defaults:"]
+    for name, value in default_config().items():
+        lines.append(f"  {name + '=' + repr(value):<34} {comments.get(name, '')}")
+    return "\n".join(lines)
+
+
+def plain_config(config):
+    """The config as plain Python types, as torch.load(weights_only=True) reads them."""
+    return {k: v for k, v in config.items() if v is None or isinstance(v, (bool, int, float, str))}
+
+
+def choose_device(name, policy='mlp'):
+    """The device, and why it was chosen."""
+    if name == 'auto':
+        if policy == 'cnn' and torch.cuda.is_available():
+            return torch.device('cuda'), "auto: the CNN's convolutions over frames run faster on a GPU"
+        if policy == 'cnn':
+            return torch.device('cpu'), "auto: no CUDA device here for the CNN"
+        # The other policies are 128-unit MLPs (or an LSTM) fed a few states per step: on a GPU
+        # each step would add a host-device copy and a kernel launch per layer, costing more than
+        # the arithmetic it moves (Stable-Baselines3 warns of the same for its MLP policies).
+        return torch.device('cpu'), "auto: small MLPs run fastest on the CPU; DEVICE=cuda or mps to override"
+    if name == 'cuda' and not torch.cuda.is_available():
+        raise UsageError("DEVICE=cuda: no CUDA device here; use DEVICE=auto or DEVICE=cpu")
+    if name == 'mps' and not torch.backends.mps.is_available():
+        raise UsageError("DEVICE=mps: no Apple MPS device here; use DEVICE=auto or DEVICE=cpu")
+    return torch.device(name), "DEVICE=" + name
+
+
+def has_display():
+    """Whether a window can open: pygame on Linux needs an X or Wayland display."""
+    if os.environ.get('SDL_VIDEODRIVER') in ('dummy', 'offscreen'):
+        return False
+    if sys.platform.startswith('linux'):
+        return bool(os.environ.get('DISPLAY') or os.environ.get('WAYLAND_DISPLAY'))
+    return True
+
+
+def seed_everything(seed):
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def make_env(env_id, frames=False, **kwargs):
+    """gym.make, and for continuous actions a wrapper that clips them to the action space:
+    a Gaussian's sample can fall outside it, and MountainCarContinuous charges its energy
+    penalty on the action as given. frames=True: the observations are the env's rendered
+    frames (POLICY='cnn'), see FrameObservation."""
+    if frames:
+        os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')    # rgb_array frames need no window
+        env = gym.make(env_id, **{**kwargs, 'render_mode': 'rgb_array'})
+        return gym.wrappers.FrameStackObservation(FrameObservation(env), FRAME_STACK)
+    env = gym.make(env_id, **kwargs)
+    if isinstance(env.action_space, gym.spaces.Box):
+        env = gym.wrappers.ClipAction(env)
+    return env
+
+
+class FrameObservation(gym.ObservationWrapper):
+    """The observation is the env's own rendered frame (600x400 RGB), in gray and 8 times
+    smaller (75x50, each pixel the mean of an 8x8 block, so a move of a fraction of a pixel
+    still changes it), inverted so that the background is 0 and the car, the track and the
+    flag are bright. FrameStackObservation then stacks the last FRAME_STACK of them."""
+    BLOCK = 8
+
+    def __init__(self, env):
+        super().__init__(env)
+        shape = (env.unwrapped.screen_height // self.BLOCK, env.unwrapped.screen_width // self.BLOCK)
+        self.observation_space = gym.spaces.Box(0, 255, shape, dtype=np.uint8)
+
+    def observation(self, observation):
+        # the track and the car are gray: one channel will do
+        gray = self.env.render()[..., 1].astype(np.uint16)
+        h, w, b = *self.observation_space.shape, self.BLOCK
+        rows = gray.reshape(h, b, w * b).sum(axis=1)        # the sum of each band of 8 rows ...
+        blocks = rows.reshape(h, w, b).sum(axis=2)          # ... and of 8 columns in each band
+        return 255 - (blocks // b ** 2).astype(np.uint8)
+
+
+def make_training_envs(config):
+    # TRAIN_TIME_LIMIT replaces the 200-step limit during training only: within 200 steps a
+    # random policy almost never reaches the flag, so nearly every return is -200 and there is
+    # next to nothing to learn from.
+    limit = config['TRAIN_TIME_LIMIT']
+    # Gymnasium's passive env checker validates an env's API on its first steps, then only adds
+    # a wrapper call to every step: off for the training envs (12% faster), on for evaluation.
+    return [make_env(config['ENV_ID'], frames=config['POLICY'] == 'cnn',
+                     max_episode_steps=-1 if limit is None else limit, disable_env_checker=True)
+            for _ in range(config['NUM_ENVS'])]
+
+
+def close_envs(envs):
+    for env in envs:
+        env.close()
+
+
+def action_dim(action_space):
+    return action_space.shape[0] if isinstance(action_space, gym.spaces.Box) else int(action_space.n)
+
+
+def policy_args(config, env):
+    """The policy network's class and the arguments that build it again from a checkpoint (the
+    observation bounds of the scaler are in its weights)."""
+    args = {'action_dim': action_dim(env.action_space), 'hidden_dim': config['HIDDEN_DIM']}
+    if config['POLICY'] == 'cnn':
+        return CNNPolicyNetwork, {'frame_shape': env.observation_space.shape, **args}
+    args = {'state_dim': env.observation_space.shape[0], **args,
+            'hide_velocity': config['HIDE_VELOCITY']}
+    if isinstance(env.action_space, gym.spaces.Box):
+        return ContinuousPolicyNetwork, {**args, 'init_std': config['INIT_STD']}
+    return (RNNPolicyNetwork if config['POLICY'] == 'lstm' else PolicyNetwork), args
+
+
+def build_networks(config, env, device):
+    cls, args = policy_args(config, env)
+    if cls is CNNPolicyNetwork:
+        policy = cls(**args)
+        value = CNNValueNetwork(args['frame_shape'], config['HIDDEN_DIM'])
+        return policy.to(device), value.to(device)
+    bounds = (env.observation_space.low, env.observation_space.high) if config['SCALE_OBS'] else (None, None)
+    policy = cls(**args, obs_low=bounds[0], obs_high=bounds[1])
+    # The baseline sees the whole state even with HIDE_VELOCITY: any b(s_t) that does not depend
+    # on a_t leaves the gradient unbiased, and it is used in training only, never to act.
+    value = ValueNetwork(args['state_dim'], config['HIDDEN_DIM'], *bounds)
+    return policy.to(device), value.to(device)
+
+
+def build_trainer(config, device):
+    seed_everything(config['SEED'])
+    # Fixed thread counts, not the machine's: the count changes how float sums are split, and so
+    # the whole run. One thread outside updates (see REINFORCE.train): with two everywhere, the
+    # second spun on its core between calls, and two runs side by side on two cores ran ten
+    # times slower.
+    torch.set_num_threads(1)
+    envs = make_training_envs(config)
+    policy, value = build_networks(config, envs[0], device)
+    return REINFORCE(envs, policy, value, config, device)
+
+# The best greedy mean return there is over MountainCar-v0's starts, about -97.7 (the figure
+# issue 7 quotes; main.py does not compute it): a curve's ceiling. None where we know of none.
+BEST_GREEDY_RETURN = {'MountainCar-v0': -97.7}
+
+
+class TrainingLog:
+    """LOG_PATH (model/training_log.csv): a row per update, and CURVE_PATH, the learning curve
+    drawn from the rows at every checkpoint (at most every CURVE_SECONDS) and at the end. A
+    resumed run keeps the rows up to its checkpoint and appends to them."""
+    COLUMNS = ('env_steps', 'episodes', 'updates', 'seconds', 'return', 'length', 'success',
+               'entropy', 'value_loss', 'explained_variance', 'lag',
+               'eval_mean', 'eval_std', 'eval_success', 'eval_complete')
+    CURVE_SECONDS = 10.0      # drawing takes ~0.1 s: a run that evaluates every second skips some
+
+    def __init__(self, path, curve_path, env_id, resume_at_step=None):
+        self.path, self.curve_path, self.env_id = path, curve_path, env_id
+        self.rows = read_training_log(path, resume_at_step) if resume_at_step is not None else []
+        self.seconds_before = self.rows[-1]['seconds'] if self.rows else 0.0
+        atomic_write(path, lambda f: f.write(csv_text(self.COLUMNS, self.rows).encode()))
+        self.file = open(path, 'a', newline='', encoding='utf-8')
+        self.writer = csv.DictWriter(self.file, self.COLUMNS)
+        self.drawn_at = 0.0
+
+    def add(self, row):
+        row = {**{c: '' for c in self.COLUMNS}, **row, 'seconds': self.seconds_before + row['seconds']}
+        self.writer.writerow(csv_fields(row))
+        self.rows.append(row)
+
+    def save(self, force=False):
+        self.file.flush()
+        if self.curve_path and (force or time.perf_counter() - self.drawn_at >= self.CURVE_SECONDS):
+            draw_learning_curve(self.rows, self.curve_path, self.env_id)
+            self.drawn_at = time.perf_counter()
+
+    def close(self):
+        if not self.file.closed:
+            self.save(force=True)
+            self.file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def csv_text(columns, rows):
+    out = io.StringIO()
+    writer = csv.DictWriter(out, columns, lineterminator='\n')
+    writer.writeheader()
+    writer.writerows(csv_fields(row) for row in rows)
+    return out.getvalue()
+
+
+def csv_fields(row):
+    """A row's numbers as text, with 6 significant digits."""
+    return {k: f"{v:.6g}" if isinstance(v, (float, np.floating)) else v for k, v in row.items()}
+
+
+def read_training_log(path, up_to_step):
+    """The rows of a training log up to env step up_to_step (those a checkpoint there has seen),
+    as numbers; a row cut short by a kill, or rows past the checkpoint, are left out."""
+    if not os.path.isfile(path):
+        return []
+    with open(path, newline='', encoding='utf-8') as f:
+        rows = list(csv.DictReader(f))
+    kept = []
+    for row in rows:
+        if None in row.values() or not row['env_steps'].isdigit() or int(row['env_steps']) > up_to_step:
+            break
+        kept.append({k: int(v) if k in ('env_steps', 'episodes', 'updates') else
+                     (v == 'True' if k == 'eval_complete' and v else float(v) if v else '')
+                     for k, v in row.items()})
+    return kept
+
+
+def draw_learning_curve(rows, path, env_id):
+    """The greedy evaluations, and the training episodes' return and length, against env steps."""
+    import matplotlib                 # imported here: only a run that draws needs it
+    matplotlib.use('Agg')             # no display
+    import matplotlib.pyplot as plt
+    steps = np.array([r['env_steps'] for r in rows])
+    evaluated = [r for r in rows if r['eval_mean'] != '']
+    figure, (top, middle, bottom) = plt.subplots(3, 1, figsize=(8, 8), sharex=True,
+                                                 gridspec_kw={'height_ratios': [2, 1, 1]})
+    complete = [r for r in evaluated if r['eval_complete']]
+    given_up = [r for r in evaluated if not r['eval_complete']]
+    x = np.array([r['env_steps'] for r in complete])
+    mean = np.array([r['eval_mean'] for r in complete])
+    std = np.array([r['eval_std'] for r in complete])
+    top.plot(x, mean, 'o-', color='C0', markersize=3, label='greedy evaluation (mean +- std)')
+    top.fill_between(x, mean - std, mean + std, color='C0', alpha=0.2)
+    if given_up:
+        top.plot([r['env_steps'] for r in given_up], [r['eval_mean'] for r in given_up], 'v',
+                 color='C0', alpha=0.4, markersize=4, label='given up: below this')
+    threshold = reward_threshold(env_id)
+    if threshold is not None:
+        top.axhline(threshold, color='C2', linestyle='--', label=f"the env's threshold ({threshold:g})")
+    best = BEST_GREEDY_RETURN.get(env_id)
+    if best is not None:
+        top.axhline(best, color='C3', linestyle=':', label=f"best achievable (about {best:g})")
+    top.set_ylabel('greedy return')
+    top.set_title(f'REINFORCE on {env_id}')
+    top.legend(loc='lower right', fontsize=8)
+    middle.plot(steps, [r['return'] for r in rows], color='C1', linewidth=0.8)
+    middle.set_ylabel('training return')
+    bottom.plot(steps, [r['length'] for r in rows], color='C4', linewidth=0.8)
+    bottom.set_yscale('log')
+    bottom.set_ylabel('training length')
+    bottom.set_xlabel('env steps')
+    for axes in (top, middle, bottom):
+        axes.grid(alpha=0.3)
+    atomic_write(path, lambda f: figure.savefig(f, format='png', dpi=80, bbox_inches='tight'))
+    plt.close(figure)
+
+
+class Progress:
+    """What training shows as it goes. On a terminal: a live tqdm bar (env steps against the
+    budget, the latest evaluation and its success rate, steps/s) under the lines it prints.
+    Elsewhere (a log file, CI): the lines only, one per evaluation. quiet: nothing at all."""
+
+    def __init__(self, total, done, quiet):
+        self.quiet, self.done = quiet, done
+        self.bar = None
+        if not quiet and sys.stdout.isatty():
+            from tqdm import tqdm      # comes with optuna
+            self.bar = tqdm(total=total, initial=done, unit='step', unit_scale=True,
+                            dynamic_ncols=True, leave=False)
+
+    def update(self, done, evaluation=None):
+        if self.bar is not None:
+            if evaluation is not None:
+                self.bar.set_postfix(eval=f"{evaluation['mean']:.1f}",
+                                     success=f"{evaluation['success']:.0%}", refresh=False)
+            self.bar.update(done - self.done)
+        self.done = done
+
+    def print(self, line):
+        if self.quiet:
+            return
+        if self.bar is not None:
+            self.bar.write(line)
+        else:
+            print(line, flush=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@contextlib.contextmanager
+def ctrl_c_deferred(progress):
+    """A first Ctrl-C (SIGINT) only sets a flag, which the training loop reads between two
+    updates (it saves the checkpoint there and stops); a second one stops at once, and
+    MODEL_PATH keeps the last checkpoint. Yields the flag, a list that is empty until then."""
+    if threading.current_thread() is not threading.main_thread():
+        yield []         # signals reach the main thread only
+        return
+    pressed = []
+
+    def handler(signum, frame):
+        if pressed:
+            raise KeyboardInterrupt
+        pressed.append(signum)
+        progress.print("Ctrl-C: stopping after this update (Ctrl-C again: at once, without saving)")
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield pressed
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
+def ctrl_c_held_back():
+    """Holds a Ctrl-C (SIGINT) back until the block is done, then delivers it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield            # signals reach the main thread only
+        return
+    received = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if received:
+            signal.raise_signal(signal.SIGINT)
+
+
+@contextlib.contextmanager
+def torch_threads(n):
+    """Lets PyTorch use n CPU threads inside the block, and one after it."""
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(1)
+
+
+def check_writable(flag, path):
+    """Refuses a path whose folder cannot be made or written, or a disk nearly full, without
+    creating anything (atomic_write makes the folder when it first writes)."""
+    folder = existing = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not (os.path.isdir(existing) and os.access(existing, os.W_OK | os.X_OK)):
+        raise UsageError(f"{flag}={path}: cannot write in {folder} ({existing} is not a writable "
+                         f"folder); choose another path")
+    if shutil.disk_usage(existing).free < 16 * 2 ** 20:
+        raise UsageError(f"{flag}={path}: the disk of {existing} has less than 16 MiB free")
+
+
+def remove_stale_temporaries(path):
+    """Removes the temporary files that atomic_write left next to path in a run killed while
+    writing (SIGKILL, a power cut): each is named after its writer's process id, and is stale
+    once that process is gone."""
+    folder = os.path.dirname(os.path.abspath(path))
+    root, ext = os.path.splitext(os.path.basename(path))
+    temporary = re.compile(rf"\.{re.escape(root)}\.tmp(\d+){re.escape(ext)}")
+    for name in os.listdir(folder) if os.path.isdir(folder) else []:
+        match = temporary.fullmatch(name)
+        if match and not process_running(int(match[1])):
+            os.remove(os.path.join(folder, name))
+
+
+def process_running(pid):
+    if os.name == 'nt':
+        return True       # os.kill(pid, 0) would end the process on Windows: keep its files
+    try:
+        os.kill(pid, 0)   # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True       # it exists, and is someone else's
+    return True
+
+
+def atomic_write(path, write, by_name=False):
+    """Writes path through a temporary file in the same folder, then renames it into place:
+    a failed write never leaves a half-written file, nor harms the old one. Ctrl-C waits until
+    the file is in place (torch.save interrupted midway fails with an error of its own)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    root, ext = os.path.splitext(os.path.basename(path))
+    tmp_path = os.path.join(folder, f".{root}.tmp{os.getpid()}{ext}")
+    with ctrl_c_held_back():
+        try:
+            if by_name:
+                write(tmp_path)
+            else:
+                with open(tmp_path, 'wb') as f:
+                    write(f)
+            os.replace(tmp_path, path)
+        finally:
+            if os.path.exists(tmp_path):
+                os.remove(tmp_path)
+
+
+def read_checkpoint(path):
+    if not os.path.isfile(path):
+        raise UsageError(f"MODEL_PATH={path}: no such file; train one first (TRAIN=True)")
+    try:
+        checkpoint = torch.load(path, map_location='cpu', weights_only=True)
+        if not (isinstance(checkpoint, dict) and 'model' in checkpoint
+                and 'hidden_dim' in checkpoint.get('network', {})):
+            raise ValueError('missing the model or network entries')
+    except Exception as e:  # any unreadable or foreign file is the user's input, not our bug
+        raise UsageError(f"MODEL_PATH={path}: not a checkpoint written by main.py "
+                         f"({type(e).__name__})") from None
+    return checkpoint
+
+POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyNetwork,
+                                                 RNNPolicyNetwork, CNNPolicyNetwork)}
+
+
+def load_policy(path):
+    """The policy network saved at path (whichever class was trained), in eval mode, on the CPU;
+    it takes raw observations."""
+    return policy_from_checkpoint(read_checkpoint(path), path)
+
+
+def policy_from_checkpoint(checkpoint, path):
+    name = checkpoint.get('policy_class', 'PolicyNetwork')
+    if name not in POLICY_CLASSES:
+        raise UsageError(f"MODEL_PATH={path}: an unknown policy network {name!r}")
+    cls = POLICY_CLASSES[name]
+    policy = cls(**checkpoint['network'])
+    try:
+        policy.load_state_dict(checkpoint['model'])
+    except RuntimeError:
+        raise UsageError(f"MODEL_PATH={path}: its weights do not fit a {cls.__name__}") from None
+    return policy.eval()
+
+
+class RefuseEveryClass(pickle.Unpickler):
+    """A params file holds a dict of numbers; a pickle that names any class could run code."""
+
+    def find_class(self, module, name):
+        raise pickle.UnpicklingError(f"refused to load {module}.{name}")
+
+
+def load_params(path, config):
+    """The tuned flags in a params file, e.g. {'LEARNING_RATE': 0.001, 'NUM_ENVS': 8}, checked
+    against config: each must be a flag, of the flag's type, and pass check_config."""
+    if not os.path.isfile(path):
+        raise UsageError(f"PARAMS_PATH={path}: no such file; write one with FINETUNE=True")
+    try:
+        with open(path, 'rb') as f:
+            params = RefuseEveryClass(f).load()
+    except Exception as e:
+        raise UsageError(f"PARAMS_PATH={path}: not a params file ({e})") from None
+    if not isinstance(params, dict):
+        raise UsageError(f"PARAMS_PATH={path}: expected a dict of flag names and values")
+    for name, value in params.items():
+        kind = OPTIONAL_FLAGS.get(name, type(config.get(name)))
+        if kind not in (int, float):
+            raise UsageError(f"PARAMS_PATH={path}: {name!r} is not a numeric flag (a params file "
+                             "maps flag names to values; write a new one with FINETUNE=True)")
+        if isinstance(value, bool) or not isinstance(value, int if kind is int else (int, float)):
+            raise UsageError(f"PARAMS_PATH={path}: {name}={value!r}: must be "
+                             + ('an integer' if kind is int else 'a number'))
+    try:
+        check_config({**config, **params})
+    except UsageError as e:
+        raise UsageError(f"PARAMS_PATH={path}: {e}") from None
+    return params
+
+
+def save_params_file(path, params):
+    """params as a plain dict of flag names and Python ints and floats."""
+    plain = {name: int(v) if isinstance(v, (int, np.integer)) else float(v) for name, v in params.items()}
+    atomic_write(path, lambda f: pickle.dump(plain, f))
+
+
+def resume_state(trainer):
+    """Everything else that the rest of a run depends on: every random generator, and each
+    training env where it is, with the episode it is in the middle of (a resumed run finishes
+    those episodes, as the uninterrupted run would). Left out for POLICY='cnn': its episodes in
+    progress are frames, hundreds of MB; a resumed CNN run starts its envs afresh."""
+    state = {'python': random.getstate(), 'numpy': numpy_global_state(), 'torch': torch.get_rng_state(),
+             'actions': trainer.rng.bit_generator.state}
+    if trainer.observations is not None and not trainer.policy_network.frames:
+        state['envs'] = [env_state(env) for env in trainer.envs]
+        state['episodes'] = [recorder_state(r) for r in trainer.recorders]
+        state['observations'] = torch.from_numpy(trainer.observations.copy())
+        memory = getattr(trainer.policy_network, 'memory', None)      # an LSTM's (h, c)
+        state['memory'] = None if memory is None else list(memory)
+    return state
+
+
+def restore_resume_state(trainer, state):
+    if state is None:
+        return         # a checkpoint of an older main.py: the run goes on, not exactly
+    random.setstate(state['python'])
+    np.random.set_state(state['numpy'])
+    torch.set_rng_state(state['torch'])
+    trainer.rng.bit_generator.state = state['actions']
+    if 'envs' not in state:
+        return
+    for env, saved in zip(trainer.envs, state['envs']):
+        restore_env_state(env, saved)
+    trainer.recorders = [restore_recorder(saved, trainer) for saved in state['episodes']]
+    trainer.observations = state['observations'].numpy().copy()
+    if state['memory'] is not None:
+        trainer.policy_network.memory = tuple(m.to(trainer.device) for m in state['memory'])
+
+
+def numpy_global_state():
+    kind, key, pos, has_gauss, gauss = np.random.get_state()
+    return (kind, key.tolist(), pos, has_gauss, gauss)
+
+
+def env_state(env):
+    """A MountainCar env's state (position, velocity), its time limit's step count, and the
+    random generator its next reset draws from."""
+    limit = time_limit(env)
+    return {'state': torch.from_numpy(np.array(env.unwrapped.state, dtype=np.float64)),
+            'elapsed_steps': None if limit is None else limit._elapsed_steps,
+            'rng': env.unwrapped.np_random.bit_generator.state}
+
+
+def restore_env_state(env, saved):
+    env.reset()          # gymnasium steps an env only after a reset; then its state is put back
+    env.unwrapped.state = saved['state'].numpy().copy()
+    if saved['elapsed_steps'] is not None:
+        time_limit(env)._elapsed_steps = saved['elapsed_steps']
+    env.unwrapped.np_random.bit_generator.state = saved['rng']
+
+
+def time_limit(env):
+    """The env's TimeLimit wrapper, or None (TRAIN_TIME_LIMIT=None)."""
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, gym.wrappers.TimeLimit):
+            return env
+        env = env.env
+    return None
+
+
+def recorder_state(recorder):
+    return {'first_update': recorder.first_update,
+            **{name: torch.from_numpy(np.array(getattr(recorder, name)))
+               for name in ('observations', 'actions', 'rewards')}}
+
+
+def restore_recorder(saved, trainer):
+    recorder = trainer.new_recorder()
+    recorder.first_update = saved['first_update']
+    for name in ('observations', 'actions', 'rewards'):
+        getattr(recorder, name).frombytes(saved[name].numpy().tobytes())
+    return recorder
+
+
 class StudyFull(Exception):
     """Raised by a trial that started after the study already held FINETUNE_TRIALS trials."""
     reason = 'started past the budget of trials'
@@ -1361,725 +2098,6 @@ def save_study_plots(study, config):
         plt.close(figure)
         paths.append(path)
     return paths
-
-
-def choose_hyperparameters(config, tuned_params=None):
-    """The config of the training run: the tuned flags of the study just run or of PARAMS_PATH
-    (LOAD_PARAMS=True) in place of the flags' own values, or the flags as they are."""
-    if tuned_params is not None:
-        params, source = tuned_params, 'the study just run'
-    elif config['LOAD_PARAMS']:
-        params, source = load_params(config['PARAMS_PATH'], config), config['PARAMS_PATH']
-    else:
-        print(f"Training with lr={config['LEARNING_RATE']:.3g}, gamma={config['GAMMA']:.5g} "
-              f"(from the flags)")
-        return config
-    print(f"Training with the tuned flags from {source}: {format_flags(params)}")
-    return {**config, **params}
-
-
-# ==========================================================================================
-# Plumbing: flags, device, seeding, files. Nothing here is reinforcement learning.
-# ==========================================================================================
-
-def flag_comments():
-    """NAME -> comment, for every flag: a flag is a line `NAME = value  # comment` of this file."""
-    with open(__file__, encoding='utf-8') as f:
-        return dict(re.findall(r"^([A-Z][A-Z0-9_]*) = .*?# (.*)$", f.read(), flags=re.M))
-
-
-def default_config():
-    """The flags as defined at the top of this file, as a dict NAME -> value."""
-    return {name: globals()[name] for name in flag_comments()}
-
-
-def parse_value(name, text, default):
-    """Turns the text of NAME=text into the type of the flag's default."""
-    kind = OPTIONAL_FLAGS.get(name, type(default))
-    if text == 'None' and (name in OPTIONAL_FLAGS or default is None):
-        return None
-    try:
-        if kind is bool:
-            if text.lower() in ('true', '1', 'yes'):
-                return True
-            if text.lower() in ('false', '0', 'no'):
-                return False
-            raise ValueError
-        if kind is int:
-            return int(text.replace('_', ''))
-        if kind is float:
-            return float(text.replace('_', ''))
-        return text.strip("'\"")
-    except ValueError:
-        example = {bool: 'True or False', int: 'an integer', float: 'a number'}[kind]
-        raise UsageError(f"{name}={text}: expected {example}"
-                         + (" or None" if name in OPTIONAL_FLAGS else "")) from None
-
-
-def parse_flags(argv):
-    """The config for this run: the defaults, overridden by NAME=value arguments."""
-    config, given = default_config(), {}
-    for arg in argv:
-        name, sep, text = arg.partition('=')
-        if not sep:
-            raise UsageError(f"'{arg}': flags are given as NAME=value, e.g. TRAIN=False "
-                             "(python main.py --help lists them)")
-        if name not in config:
-            raise UsageError(f"unknown flag '{name}' (python main.py --help lists the flags)")
-        given[name] = parse_value(name, text, config[name])
-    for (flag, value), defaults in VARIANT_DEFAULTS.items():
-        if given.get(flag, config[flag]) == value:
-            config.update(defaults)
-    config.update(given)
-    check_config(config)
-    return config
-
-
-def check_config(config):
-    """Refuses values that would fail later, before any work is done."""
-    def require(ok, message):
-        if not ok:
-            raise UsageError(message)
-    require(config['RENDER_MODE'] in RENDER_MODES,
-            f"RENDER_MODE={config['RENDER_MODE']}: use None or 'human'")
-    require(config['DEVICE'] in DEVICES, f"DEVICE={config['DEVICE']}: use one of {', '.join(DEVICES)}")
-    require(0 < config['GAMMA'] <= 1, f"GAMMA={config['GAMMA']}: must be in (0, 1]")
-    require(0 < config['POLICY_AVERAGE'] <= 1,
-            f"POLICY_AVERAGE={config['POLICY_AVERAGE']}: must be in (0, 1]")
-    for name in ('LEARNING_RATE', 'VALUE_LEARNING_RATE', 'RETURN_SCALE'):
-        require(config[name] > 0, f"{name}={config[name]}: must be > 0")
-    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'EVAL_EPISODES', 'CONFIRM_EPISODES',
-                 'EVAL_INTERVAL', 'HIDDEN_DIM', 'TRAINING_EPISODES', 'MAX_ENV_STEPS', 'FINETUNE_TRIALS',
-                 'FINETUNE_STEPS', 'FINETUNE_SEEDS'):
-        require(config[name] >= 1, f"{name}={config[name]}: must be at least 1")
-    require(config['ENTROPY_COEF'] >= 0, f"ENTROPY_COEF={config['ENTROPY_COEF']}: must be >= 0")
-    require(config['MAX_TRAIN_SECONDS'] > 0, f"MAX_TRAIN_SECONDS={config['MAX_TRAIN_SECONDS']}: must be > 0")
-    require(config['TRAIN_TIME_LIMIT'] is None or config['TRAIN_TIME_LIMIT'] >= 1,
-            f"TRAIN_TIME_LIMIT={config['TRAIN_TIME_LIMIT']}: must be at least 1, or None")
-    require(config['UPDATE_STEPS'] is None or config['UPDATE_STEPS'] >= 1,
-            f"UPDATE_STEPS={config['UPDATE_STEPS']}: must be at least 1, or None")
-    require(config['SEED'] >= 0, f"SEED={config['SEED']}: must be >= 0")
-    require(config['FINETUNE_SEED'] >= 0, f"FINETUNE_SEED={config['FINETUNE_SEED']}: must be >= 0")
-    require(config['HEARTBEAT_SECONDS'] > 0,
-            f"HEARTBEAT_SECONDS={config['HEARTBEAT_SECONDS']}: must be > 0")
-    require(config['STORAGE'].endswith('.log') or '://' in config['STORAGE'],
-            f"STORAGE={hide_password(config['STORAGE'])}: use a path ending in .log (a journal file) "
-            "or a database URL such as postgresql://user:password@host/db")
-    try:
-        gym.spec(config['ENV_ID'])
-    except gym.error.Error:
-        raise UsageError(f"ENV_ID={config['ENV_ID']}: not a registered Gymnasium env") from None
-    require(config['ENV_ID'] in ENV_IDS, f"ENV_ID={config['ENV_ID']}: use one of {', '.join(ENV_IDS)}")
-    require(not config['EVAL_GIVE_UP'] or config['ENV_ID'] == 'MountainCar-v0',
-            "EVAL_GIVE_UP=True needs MountainCar-v0, where every reward is -1; use EVAL_GIVE_UP=False")
-    require(config['CURVE_PATH'] is None or config['LOG_PATH'] is not None,
-            f"CURVE_PATH={config['CURVE_PATH']}: the curve is drawn from the training log; "
-            "give a LOG_PATH, or CURVE_PATH=None")
-    require(config['INIT_STD'] > 0, f"INIT_STD={config['INIT_STD']}: must be > 0")
-    require(config['POLICY'] in POLICIES, f"POLICY={config['POLICY']}: use one of {', '.join(POLICIES)}")
-    require(config['POLICY'] != 'cnn' or not config['HIDE_VELOCITY'],
-            "HIDE_VELOCITY=True: for a policy that sees states; POLICY=cnn sees frames, use POLICY=lstm")
-    require(config['POLICY'] != 'cnn' or config['RENDER_MODE'] is None,
-            "RENDER_MODE=human: POLICY=cnn renders its frames off-screen; watch the video at VIDEO_PATH")
-    require(config['POLICY'] == 'mlp' or config['ENV_ID'] == 'MountainCar-v0',
-            f"POLICY={config['POLICY']}: written for MountainCar-v0's discrete actions; use POLICY=mlp")
-    check_seed_ranges(config)
-
-
-def check_seed_ranges(config):
-    """Training, validation and test episodes must never share a seed: an evaluation on a seed
-    that training used is not held out. Training env i of seed s starts from s * 1000 + i."""
-    last_study_seed = config['FINETUNE_SEED'] + config['FINETUNE_SEEDS'] - 1
-    ranges = {'SEED': (config['SEED'] * 1000, config['SEED'] * 1000 + config['NUM_ENVS']),
-              'FINETUNE_SEED': (config['FINETUNE_SEED'] * 1000,
-                                last_study_seed * 1000 + max(Optimizer.SEARCH_SPACE['NUM_ENVS'])),
-              'VALIDATION_SEED': (config['VALIDATION_SEED'],
-                                  config['VALIDATION_SEED'] + VALIDATION_SEEDS),
-              'TEST_SEED': (config['TEST_SEED'], config['TEST_SEED'] + config['EVAL_EPISODES'])}
-    names = list(ranges)
-    for i, a in enumerate(names):
-        for b in names[i + 1:]:
-            if (a, b) == ('SEED', 'FINETUNE_SEED'):
-                continue        # two training ranges may share seeds: nothing is evaluated on them
-            (a_low, a_high), (b_low, b_high) = ranges[a], ranges[b]
-            if a_low < b_high and b_low < a_high:
-                raise UsageError(f"{a}={config[a]} and {b}={config[b]}: their episodes' seeds "
-                                 f"overlap ({a_low:,}..{a_high - 1:,} and {b_low:,}..{b_high - 1:,}); "
-                                 f"choose values whose ranges are apart")
-
-
-def has_display():
-    """Whether a window can open: pygame on Linux needs an X or Wayland display."""
-    if os.environ.get('SDL_VIDEODRIVER') in ('dummy', 'offscreen'):
-        return False
-    if sys.platform.startswith('linux'):
-        return bool(os.environ.get('DISPLAY') or os.environ.get('WAYLAND_DISPLAY'))
-    return True
-
-
-def help_text():
-    comments = flag_comments()
-    lines = ["usage: python main.py [NAME=value ...]", "",
-             "Trains REINFORCE on MountainCar-v0 (see README.md). Flags, with their defaults:"]
-    for name, value in default_config().items():
-        lines.append(f"  {name + '=' + repr(value):<34} {comments.get(name, '')}")
-    return "\n".join(lines)
-
-
-def plain_config(config):
-    """The config as plain Python types, as torch.load(weights_only=True) reads them."""
-    return {k: v for k, v in config.items() if v is None or isinstance(v, (bool, int, float, str))}
-
-
-def choose_device(name, policy='mlp'):
-    """The device, and why it was chosen."""
-    if name == 'auto':
-        if policy == 'cnn' and torch.cuda.is_available():
-            return torch.device('cuda'), "auto: the CNN's convolutions over frames run faster on a GPU"
-        if policy == 'cnn':
-            return torch.device('cpu'), "auto: no CUDA device here for the CNN"
-        # The other policies are 128-unit MLPs (or an LSTM) fed a few states per step: on a GPU
-        # each step would add a host-device copy and a kernel launch per layer, costing more than
-        # the arithmetic it moves (Stable-Baselines3 warns of the same for its MLP policies).
-        return torch.device('cpu'), "auto: small MLPs run fastest on the CPU; DEVICE=cuda or mps to override"
-    if name == 'cuda' and not torch.cuda.is_available():
-        raise UsageError("DEVICE=cuda: no CUDA device here; use DEVICE=auto or DEVICE=cpu")
-    if name == 'mps' and not torch.backends.mps.is_available():
-        raise UsageError("DEVICE=mps: no Apple MPS device here; use DEVICE=auto or DEVICE=cpu")
-    return torch.device(name), "DEVICE=" + name
-
-
-def seed_everything(seed):
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def make_env(env_id, frames=False, **kwargs):
-    """gym.make, and for continuous actions a wrapper that clips them to the action space:
-    a Gaussian's sample can fall outside it, and MountainCarContinuous charges its energy
-    penalty on the action as given. frames=True: the observations are the env's rendered
-    frames (POLICY='cnn'), see FrameObservation."""
-    if frames:
-        os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')    # rgb_array frames need no window
-        env = gym.make(env_id, **{**kwargs, 'render_mode': 'rgb_array'})
-        return gym.wrappers.FrameStackObservation(FrameObservation(env), FRAME_STACK)
-    env = gym.make(env_id, **kwargs)
-    if isinstance(env.action_space, gym.spaces.Box):
-        env = gym.wrappers.ClipAction(env)
-    return env
-
-
-class FrameObservation(gym.ObservationWrapper):
-    """The observation is the env's own rendered frame (600x400 RGB), in gray and 8 times
-    smaller (75x50, each pixel the mean of an 8x8 block, so a move of a fraction of a pixel
-    still changes it), inverted so that the background is 0 and the car, the track and the
-    flag are bright. FrameStackObservation then stacks the last FRAME_STACK of them."""
-    BLOCK = 8
-
-    def __init__(self, env):
-        super().__init__(env)
-        shape = (env.unwrapped.screen_height // self.BLOCK, env.unwrapped.screen_width // self.BLOCK)
-        self.observation_space = gym.spaces.Box(0, 255, shape, dtype=np.uint8)
-
-    def observation(self, observation):
-        # the track and the car are gray: one channel will do
-        gray = self.env.render()[..., 1].astype(np.uint16)
-        h, w, b = *self.observation_space.shape, self.BLOCK
-        rows = gray.reshape(h, b, w * b).sum(axis=1)        # the sum of each band of 8 rows ...
-        blocks = rows.reshape(h, w, b).sum(axis=2)          # ... and of 8 columns in each band
-        return 255 - (blocks // b ** 2).astype(np.uint8)
-
-
-def make_training_envs(config):
-    # TRAIN_TIME_LIMIT replaces the 200-step limit during training only: within 200 steps a
-    # random policy almost never reaches the flag, so nearly every return is -200 and there is
-    # next to nothing to learn from.
-    limit = config['TRAIN_TIME_LIMIT']
-    # Gymnasium's passive env checker validates an env's API on its first steps, then only adds
-    # a wrapper call to every step: off for the training envs (12% faster), on for evaluation.
-    return [make_env(config['ENV_ID'], frames=config['POLICY'] == 'cnn',
-                     max_episode_steps=-1 if limit is None else limit, disable_env_checker=True)
-            for _ in range(config['NUM_ENVS'])]
-
-
-def close_envs(envs):
-    for env in envs:
-        env.close()
-
-
-def action_dim(action_space):
-    return action_space.shape[0] if isinstance(action_space, gym.spaces.Box) else int(action_space.n)
-
-
-def policy_args(config, env):
-    """The policy network's class and the arguments that build it again from a checkpoint (the
-    observation bounds of the scaler are in its weights)."""
-    args = {'action_dim': action_dim(env.action_space), 'hidden_dim': config['HIDDEN_DIM']}
-    if config['POLICY'] == 'cnn':
-        return CNNPolicyNetwork, {'frame_shape': env.observation_space.shape, **args}
-    args = {'state_dim': env.observation_space.shape[0], **args,
-            'hide_velocity': config['HIDE_VELOCITY']}
-    if isinstance(env.action_space, gym.spaces.Box):
-        return ContinuousPolicyNetwork, {**args, 'init_std': config['INIT_STD']}
-    return (RNNPolicyNetwork if config['POLICY'] == 'lstm' else PolicyNetwork), args
-
-
-def build_networks(config, env, device):
-    cls, args = policy_args(config, env)
-    if cls is CNNPolicyNetwork:
-        policy = cls(**args)
-        value = CNNValueNetwork(args['frame_shape'], config['HIDDEN_DIM'])
-        return policy.to(device), value.to(device)
-    bounds = (env.observation_space.low, env.observation_space.high) if config['SCALE_OBS'] else (None, None)
-    policy = cls(**args, obs_low=bounds[0], obs_high=bounds[1])
-    # The baseline sees the whole state even with HIDE_VELOCITY: any b(s_t) that does not depend
-    # on a_t leaves the gradient unbiased, and it is used in training only, never to act.
-    value = ValueNetwork(args['state_dim'], config['HIDDEN_DIM'], *bounds)
-    return policy.to(device), value.to(device)
-
-
-def build_trainer(config, device):
-    seed_everything(config['SEED'])
-    # Fixed thread counts, not the machine's: the count changes how float sums are split, and so
-    # the whole run. One thread outside updates (see REINFORCE.train): with two everywhere, the
-    # second spun on its core between calls, and two runs side by side on two cores ran ten
-    # times slower.
-    torch.set_num_threads(1)
-    envs = make_training_envs(config)
-    policy, value = build_networks(config, envs[0], device)
-    return REINFORCE(envs, policy, value, config, device)
-
-
-def resume_state(trainer):
-    """Everything else that the rest of a run depends on: every random generator, and each
-    training env where it is, with the episode it is in the middle of (a resumed run finishes
-    those episodes, as the uninterrupted run would). Left out for POLICY='cnn': its episodes in
-    progress are frames, hundreds of MB; a resumed CNN run starts its envs afresh."""
-    state = {'python': random.getstate(), 'numpy': numpy_global_state(), 'torch': torch.get_rng_state(),
-             'actions': trainer.rng.bit_generator.state}
-    if trainer.observations is not None and not trainer.policy_network.frames:
-        state['envs'] = [env_state(env) for env in trainer.envs]
-        state['episodes'] = [recorder_state(r) for r in trainer.recorders]
-        state['observations'] = torch.from_numpy(trainer.observations.copy())
-        memory = getattr(trainer.policy_network, 'memory', None)      # an LSTM's (h, c)
-        state['memory'] = None if memory is None else list(memory)
-    return state
-
-
-def restore_resume_state(trainer, state):
-    if state is None:
-        return         # a checkpoint of an older main.py: the run goes on, not exactly
-    random.setstate(state['python'])
-    np.random.set_state(state['numpy'])
-    torch.set_rng_state(state['torch'])
-    trainer.rng.bit_generator.state = state['actions']
-    if 'envs' not in state:
-        return
-    for env, saved in zip(trainer.envs, state['envs']):
-        restore_env_state(env, saved)
-    trainer.recorders = [restore_recorder(saved, trainer) for saved in state['episodes']]
-    trainer.observations = state['observations'].numpy().copy()
-    if state['memory'] is not None:
-        trainer.policy_network.memory = tuple(m.to(trainer.device) for m in state['memory'])
-
-
-def numpy_global_state():
-    kind, key, pos, has_gauss, gauss = np.random.get_state()
-    return (kind, key.tolist(), pos, has_gauss, gauss)
-
-
-def env_state(env):
-    """A MountainCar env's state (position, velocity), its time limit's step count, and the
-    random generator its next reset draws from."""
-    limit = time_limit(env)
-    return {'state': torch.from_numpy(np.array(env.unwrapped.state, dtype=np.float64)),
-            'elapsed_steps': None if limit is None else limit._elapsed_steps,
-            'rng': env.unwrapped.np_random.bit_generator.state}
-
-
-def restore_env_state(env, saved):
-    env.reset()          # gymnasium steps an env only after a reset; then its state is put back
-    env.unwrapped.state = saved['state'].numpy().copy()
-    if saved['elapsed_steps'] is not None:
-        time_limit(env)._elapsed_steps = saved['elapsed_steps']
-    env.unwrapped.np_random.bit_generator.state = saved['rng']
-
-
-def time_limit(env):
-    """The env's TimeLimit wrapper, or None (TRAIN_TIME_LIMIT=None)."""
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, gym.wrappers.TimeLimit):
-            return env
-        env = env.env
-    return None
-
-
-def recorder_state(recorder):
-    return {'first_update': recorder.first_update,
-            **{name: torch.from_numpy(np.array(getattr(recorder, name)))
-               for name in ('observations', 'actions', 'rewards')}}
-
-
-def restore_recorder(saved, trainer):
-    recorder = trainer.new_recorder()
-    recorder.first_update = saved['first_update']
-    for name in ('observations', 'actions', 'rewards'):
-        getattr(recorder, name).frombytes(saved[name].numpy().tobytes())
-    return recorder
-
-
-def check_writable(flag, path):
-    """Refuses a path whose folder cannot be made or written, or a disk nearly full, without
-    creating anything (atomic_write makes the folder when it first writes)."""
-    folder = existing = os.path.dirname(os.path.abspath(path))
-    while not os.path.exists(existing):
-        existing = os.path.dirname(existing)
-    if not (os.path.isdir(existing) and os.access(existing, os.W_OK | os.X_OK)):
-        raise UsageError(f"{flag}={path}: cannot write in {folder} ({existing} is not a writable "
-                         f"folder); choose another path")
-    if shutil.disk_usage(existing).free < 16 * 2 ** 20:
-        raise UsageError(f"{flag}={path}: the disk of {existing} has less than 16 MiB free")
-
-
-def remove_stale_temporaries(path):
-    """Removes the temporary files that atomic_write left next to path in a run killed while
-    writing (SIGKILL, a power cut): each is named after its writer's process id, and is stale
-    once that process is gone."""
-    folder = os.path.dirname(os.path.abspath(path))
-    root, ext = os.path.splitext(os.path.basename(path))
-    temporary = re.compile(rf"\.{re.escape(root)}\.tmp(\d+){re.escape(ext)}")
-    for name in os.listdir(folder) if os.path.isdir(folder) else []:
-        match = temporary.fullmatch(name)
-        if match and not process_running(int(match[1])):
-            os.remove(os.path.join(folder, name))
-
-
-def process_running(pid):
-    if os.name == 'nt':
-        return True       # os.kill(pid, 0) would end the process on Windows: keep its files
-    try:
-        os.kill(pid, 0)   # signal 0: only asks whether the process exists
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True       # it exists, and is someone else's
-    return True
-
-
-def atomic_write(path, write, by_name=False):
-    """Writes path through a temporary file in the same folder, then renames it into place:
-    a failed write never leaves a half-written file, nor harms the old one. Ctrl-C waits until
-    the file is in place (torch.save interrupted midway fails with an error of its own)."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    root, ext = os.path.splitext(os.path.basename(path))
-    tmp_path = os.path.join(folder, f".{root}.tmp{os.getpid()}{ext}")
-    with ctrl_c_held_back():
-        try:
-            if by_name:
-                write(tmp_path)
-            else:
-                with open(tmp_path, 'wb') as f:
-                    write(f)
-            os.replace(tmp_path, path)
-        finally:
-            if os.path.exists(tmp_path):
-                os.remove(tmp_path)
-
-
-class Progress:
-    """What training shows as it goes. On a terminal: a live tqdm bar (env steps against the
-    budget, the latest evaluation and its success rate, steps/s) under the lines it prints.
-    Elsewhere (a log file, CI): the lines only, one per evaluation. quiet: nothing at all."""
-
-    def __init__(self, total, done, quiet):
-        self.quiet, self.done = quiet, done
-        self.bar = None
-        if not quiet and sys.stdout.isatty():
-            from tqdm import tqdm      # comes with optuna
-            self.bar = tqdm(total=total, initial=done, unit='step', unit_scale=True,
-                            dynamic_ncols=True, leave=False)
-
-    def update(self, done, evaluation=None):
-        if self.bar is not None:
-            if evaluation is not None:
-                self.bar.set_postfix(eval=f"{evaluation['mean']:.1f}",
-                                     success=f"{evaluation['success']:.0%}", refresh=False)
-            self.bar.update(done - self.done)
-        self.done = done
-
-    def print(self, line):
-        if self.quiet:
-            return
-        if self.bar is not None:
-            self.bar.write(line)
-        else:
-            print(line, flush=True)
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
-@contextlib.contextmanager
-def ctrl_c_deferred(progress):
-    """A first Ctrl-C (SIGINT) only sets a flag, which the training loop reads between two
-    updates (it saves the checkpoint there and stops); a second one stops at once, and
-    MODEL_PATH keeps the last checkpoint. Yields the flag, a list that is empty until then."""
-    if threading.current_thread() is not threading.main_thread():
-        yield []         # signals reach the main thread only
-        return
-    pressed = []
-
-    def handler(signum, frame):
-        if pressed:
-            raise KeyboardInterrupt
-        pressed.append(signum)
-        progress.print("Ctrl-C: stopping after this update (Ctrl-C again: at once, without saving)")
-    previous = signal.signal(signal.SIGINT, handler)
-    try:
-        yield pressed
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-@contextlib.contextmanager
-def torch_threads(n):
-    """Lets PyTorch use n CPU threads inside the block, and one after it."""
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(1)
-
-
-@contextlib.contextmanager
-def ctrl_c_held_back():
-    """Holds a Ctrl-C (SIGINT) back until the block is done, then delivers it."""
-    if threading.current_thread() is not threading.main_thread():
-        yield            # signals reach the main thread only
-        return
-    received = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-        if received:
-            signal.raise_signal(signal.SIGINT)
-
-
-def read_checkpoint(path):
-    if not os.path.isfile(path):
-        raise UsageError(f"MODEL_PATH={path}: no such file; train one first (TRAIN=True)")
-    try:
-        checkpoint = torch.load(path, map_location='cpu', weights_only=True)
-        if not (isinstance(checkpoint, dict) and 'model' in checkpoint
-                and 'hidden_dim' in checkpoint.get('network', {})):
-            raise ValueError('missing the model or network entries')
-    except Exception as e:  # any unreadable or foreign file is the user's input, not our bug
-        raise UsageError(f"MODEL_PATH={path}: not a checkpoint written by main.py "
-                         f"({type(e).__name__})") from None
-    return checkpoint
-
-
-POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyNetwork,
-                                                 RNNPolicyNetwork, CNNPolicyNetwork)}
-
-
-def load_policy(path):
-    """The policy network saved at path (whichever class was trained), in eval mode, on the CPU;
-    it takes raw observations."""
-    return policy_from_checkpoint(read_checkpoint(path), path)
-
-
-def policy_from_checkpoint(checkpoint, path):
-    name = checkpoint.get('policy_class', 'PolicyNetwork')
-    if name not in POLICY_CLASSES:
-        raise UsageError(f"MODEL_PATH={path}: an unknown policy network {name!r}")
-    cls = POLICY_CLASSES[name]
-    policy = cls(**checkpoint['network'])
-    try:
-        policy.load_state_dict(checkpoint['model'])
-    except RuntimeError:
-        raise UsageError(f"MODEL_PATH={path}: its weights do not fit a {cls.__name__}") from None
-    return policy.eval()
-
-
-class RefuseEveryClass(pickle.Unpickler):
-    """A params file holds a dict of numbers; a pickle that names any class could run code."""
-
-    def find_class(self, module, name):
-        raise pickle.UnpicklingError(f"refused to load {module}.{name}")
-
-
-def load_params(path, config):
-    """The tuned flags in a params file, e.g. {'LEARNING_RATE': 0.001, 'NUM_ENVS': 8}, checked
-    against config: each must be a flag, of the flag's type, and pass check_config."""
-    if not os.path.isfile(path):
-        raise UsageError(f"PARAMS_PATH={path}: no such file; write one with FINETUNE=True")
-    try:
-        with open(path, 'rb') as f:
-            params = RefuseEveryClass(f).load()
-    except Exception as e:
-        raise UsageError(f"PARAMS_PATH={path}: not a params file ({e})") from None
-    if not isinstance(params, dict):
-        raise UsageError(f"PARAMS_PATH={path}: expected a dict of flag names and values")
-    for name, value in params.items():
-        kind = OPTIONAL_FLAGS.get(name, type(config.get(name)))
-        if kind not in (int, float):
-            raise UsageError(f"PARAMS_PATH={path}: {name!r} is not a numeric flag (a params file "
-                             "maps flag names to values; write a new one with FINETUNE=True)")
-        if isinstance(value, bool) or not isinstance(value, int if kind is int else (int, float)):
-            raise UsageError(f"PARAMS_PATH={path}: {name}={value!r}: must be "
-                             + ('an integer' if kind is int else 'a number'))
-    try:
-        check_config({**config, **params})
-    except UsageError as e:
-        raise UsageError(f"PARAMS_PATH={path}: {e}") from None
-    return params
-
-
-def save_params_file(path, params):
-    """params as a plain dict of flag names and Python ints and floats."""
-    plain = {name: int(v) if isinstance(v, (int, np.integer)) else float(v) for name, v in params.items()}
-    atomic_write(path, lambda f: pickle.dump(plain, f))
-
-
-# ==========================================================================================
-# 4.5 Running the training process
-# ==========================================================================================
-
-def run(config):
-    """Does what the flags ask, and returns a summary dict (the benchmarks read it)."""
-    device, why = choose_device(config['DEVICE'], config['POLICY'])
-    print(f"Device: {device} ({why})")
-    if config['RENDER_MODE'] == 'human' and not has_display():
-        raise UsageError("RENDER_MODE=human: no display here (no DISPLAY or WAYLAND_DISPLAY, or "
-                         "SDL_VIDEODRIVER=dummy); use RENDER_MODE=None and watch the video at VIDEO_PATH")
-    # Check the files this run will read before doing any work.
-    if (not config['TRAIN'] and not config['FINETUNE']) or config['RESUME']:
-        read_checkpoint(config['MODEL_PATH'])
-    if config['LOAD_PARAMS'] and not config['FINETUNE']:
-        load_params(config['PARAMS_PATH'], config)
-    # ... and that the files it will write can be written, before hours of training.
-    for flag in files_written(config):
-        check_writable(flag, config[flag])
-        remove_stale_temporaries(config[flag])
-
-    tuned = None
-    if config['FINETUNE']:
-        tuned = Optimizer(config, device).optimize(config['FINETUNE_TRIALS'])
-        if not config['TRAIN']:
-            print(f"TRAIN=False: tuning only. Train with the tuned values: "
-                  f"python main.py LOAD_PARAMS=True PARAMS_PATH={config['PARAMS_PATH']}")
-            return {'config': plain_config(config), 'tuned': tuned}
-    summary = {'config': plain_config(config)}
-    if config['TRAIN']:
-        config = choose_hyperparameters(config, tuned)
-        trainer = build_trainer(config, device)
-        if config['RESUME']:
-            trainer.load_checkpoint(config['MODEL_PATH'])
-            print(f"Resuming from {config['MODEL_PATH']}: {trainer.episode:,} episodes, "
-                  f"{trainer.env_steps:,} steps")
-        print(f"Training on {config['NUM_ENVS']} x {config['ENV_ID']} "
-              f"(training time limit {config['TRAIN_TIME_LIMIT']} steps), "
-              f"an update per {config['EPISODES_PER_UPDATE']} episodes"
-              + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
-        started = time.perf_counter()
-        with open_training_log(config, trainer) as log:
-            summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
-                                               config['MAX_TRAIN_SECONDS'],
-                                               save_model=config['SAVE_MODEL'], log=log)
-        summary['train_seconds'] = time.perf_counter() - started
-        summary['env_steps'] = trainer.env_steps
-        close_envs(trainer.envs)
-        if config['SAVE_MODEL']:
-            print(f"Saved model to {config['MODEL_PATH']}")
-        policy = trainer.average_policy.eval()
-    else:
-        checkpoint = read_checkpoint(config['MODEL_PATH'])
-        policy = policy_from_checkpoint(checkpoint, config['MODEL_PATH']).to(device)
-        # evaluated on the env it was trained on, whatever ENV_ID says now
-        trained_on = checkpoint['config'].get('ENV_ID', config['ENV_ID'])
-        config = {**config, 'ENV_ID': trained_on}
-        print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {trained_on})")
-
-    result = evaluate_policy(policy, config['ENV_ID'], config['EVAL_EPISODES'], config['TEST_SEED'], device)
-    summary['evaluation'] = result
-    threshold = reward_threshold(config['ENV_ID'])
-    verdict = ("meets" if result['mean'] >= threshold else "does NOT meet")
-    print(f"Evaluation: greedy mean return {result['mean']:.2f} +- {result['std']:.2f} over "
-          f"{config['EVAL_EPISODES']} episodes (seeds {config['TEST_SEED']}..."
-          f"{config['TEST_SEED'] + config['EVAL_EPISODES'] - 1}), success {result['success']:.0%}: "
-          f"{verdict} the {config['ENV_ID']} threshold of {threshold:g}")
-    if config['RENDER_MODE'] == 'human':
-        show_policy(policy, config['ENV_ID'], 3, config['TEST_SEED'], device)
-    if config['SAVE_VIDEO']:
-        frames = record_video(policy, config['ENV_ID'], config['VIDEO_PATH'], config['TEST_SEED'], device)
-        summary['video_frames'] = frames
-        print(f"Saved video of one greedy episode ({frames} frames) to {config['VIDEO_PATH']}")
-    print_summary(config, summary, type(policy).__name__, verdict, threshold)
-    return summary
-
-
-def open_training_log(config, trainer):
-    """The TrainingLog at LOG_PATH (continued where the checkpoint stopped, with RESUME), or
-    none (LOG_PATH=None)."""
-    if config['LOG_PATH'] is None:
-        return contextlib.nullcontext(None)
-    return TrainingLog(config['LOG_PATH'], config['CURVE_PATH'], config['ENV_ID'],
-                       resume_at_step=trainer.env_steps if config['RESUME'] else None)
-
-
-def files_written(config):
-    """The flags naming the files this run writes (the study's own files aside)."""
-    writes = {'MODEL_PATH': config['TRAIN'] and config['SAVE_MODEL'],
-              'LOG_PATH': config['TRAIN'] and config['LOG_PATH'] is not None,
-              'CURVE_PATH': config['TRAIN'] and config['CURVE_PATH'] is not None,
-              'VIDEO_PATH': config['SAVE_VIDEO'], 'PARAMS_PATH': config['FINETUNE']}
-    return [flag for flag, on in writes.items() if on]
-
-
-def print_summary(config, summary, policy_name, verdict, threshold):
-    """The run in a few lines: what was trained, how long, how well, and the files written."""
-    defaults = default_config()
-    changed = [f"{k}={v}" for k, v in config.items() if k in defaults and v != defaults[k]]
-    files = [config[flag] for flag in files_written(config)]
-    result = summary['evaluation']
-    print("Summary:")
-    print(f"  {'trained' if config['TRAIN'] else 'evaluated'} {policy_name} on {config['ENV_ID']}; "
-          f"flags changed: {', '.join(changed) or 'none'}")
-    if config['TRAIN']:
-        print(f"  {summary['env_steps']:,} env steps in {summary['train_seconds']:.0f} s of training")
-    print(f"  greedy mean return {result['mean']:.2f} over {len(result['returns'])} test episodes: "
-          f"{verdict} the threshold of {threshold:g}")
-    print(f"  files written: {', '.join(files) or 'none'}")
-
-
-def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a in ('-h', '--help', 'help') for a in argv):
-        print(help_text())
-        return 0
-    try:
-        run(parse_flags(argv))
-    except UsageError as e:
-        print(f"main.py: error: {e}", file=sys.stderr)
-        return 2
-    except TrainingDiverged as e:
-        print(f"main.py: error: {e}", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
-        return 130
-    return 0
 
 
 if __name__ == "__main__":

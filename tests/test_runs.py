@@ -435,3 +435,12 @@ def test_a_gif_video(tiny, tmp_path):
     assert result.returncode == 0, result.stderr
     frames = imageio.mimread(tmp_path / 'car.gif')
     assert len(frames) > 50 and frames[0].shape[:2] == (200, 300)
+
+
+def test_a_nearly_full_disk_is_refused(tmp_path, monkeypatch):
+    import collections
+    usage = collections.namedtuple('usage', 'total used free')
+    monkeypatch.setattr(main.shutil, 'disk_usage', lambda path: usage(10 ** 9, 10 ** 9 - 2 ** 20, 2 ** 20))
+    with pytest.raises(main.UsageError, match=r'MODEL_PATH=.*less than 16 MiB free'):
+        main.check_writable('MODEL_PATH', str(tmp_path / 'm.pth'))
+    assert os.listdir(tmp_path) == []
