@@ -47,7 +47,12 @@ from torch.distributions import Categorical, Independent, Normal
 # Edit them here, or override any of them for one run:  python main.py NAME=value ...
 # ==========================================================================================
 
-# The article's flags
+# The article's flags. Where a default differs from the article's: SAVE_VIDEO (article: False)
+# so that a run shows its car; RENDER_MODE (article: 'rgb_array', which showed nothing); the
+# episodes are a cap (article: 1,000, the length of a run; ours stops at STOP_RETURN); 20 trials
+# (article: 100) of 2 x 1.5M env steps each, as a study of 100 would take hours here;
+# GAMMA (article: 0.99, which sees ~100 steps ahead, while early episodes last thousands) and
+# LEARNING_RATE (article: 1e-3) are the Optuna study's.
 TRAIN = True                  # True: train a policy; False: load MODEL_PATH and evaluate it
 FINETUNE = False              # True: run (or join) the Optuna study (4.4) first, save PARAMS_PATH
 SAVE_MODEL = True             # True: write the checkpoint to MODEL_PATH during and after training
@@ -58,7 +63,8 @@ FINETUNE_TRIALS = 20          # trials of the study, counted across all its work
 GAMMA = 0.9964                # discount factor gamma in G_t = r_t + gamma * G_{t+1}
 LEARNING_RATE = 1.26e-3       # Adam learning rate of the policy network
 
-# What a real run needs
+# What a real run needs. Paths are relative to the working directory, as for any command-line
+# tool (the article's were relative to main.py's folder, and its params file model/params.pkl).
 SEED = 0                      # seeds python, numpy, torch, the action sampler and the training envs
 DEVICE = 'auto'               # 'auto' (cpu; cuda for POLICY='cnn' where there is one), 'cpu', 'cuda', 'mps'
 THREADS = 2                   # CPU threads of PyTorch in an update (a run depends on it, as on SEED)
@@ -228,8 +234,9 @@ class PolicyNetwork(Policy):
         """pi(.|s) as a torch distribution: REINFORCE uses its log_prob and entropy, and the
         greedy evaluation its mode (here the most probable action). lengths (of the episodes
         that x lays end to end) matter to a recurrent policy only."""
-        # validate_args=False: NaN logits (a diverged update) reach the loss, where check_finite
-        # stops the run with the step and the cure, rather than a ValueError from in here
+        # From the logits, log pi is log_softmax(f): the article's torch.log(softmax(f)) gives
+        # -inf once a probability rounds to 0. validate_args=False: NaN logits (a diverged
+        # update) reach the loss, where check_finite names the step and the cure.
         return Categorical(logits=self.logits(x), validate_args=False)
 
     def sample(self, x, rng):
@@ -441,6 +448,8 @@ def reinforce_loss(policy_network, observations, actions, advantages, entropy_co
     pi = policy_network.distribution(observations, lengths)
     log_prob = pi.log_prob(actions)            # log pi(a_t|s_t)
     entropy = pi.entropy().mean()
+    # The article summed over the steps; the mean keeps the step size the same whether a batch
+    # holds thousands of steps (early) or a few hundred (late).
     return -(log_prob * advantages).mean() - entropy_coef * entropy, entropy
 
 
@@ -463,6 +472,8 @@ class REINFORCE:
         self.config = config
         self.device = device
         self.gamma = config['GAMMA']
+        # Each trainer builds its own Adam (the article passed one in, and Optuna's trials then
+        # shared one network and its optimizer's moments).
         self.optimizer = optim.Adam(policy_network.parameters(), lr=config['LEARNING_RATE'])
         self.value_optimizer = optim.Adam(value_network.parameters(),
                                           lr=config['VALUE_LEARNING_RATE'])
@@ -483,7 +494,12 @@ class REINFORCE:
         """Collect, update, evaluate, checkpoint; stop at a budget or once STOP_RETURN is met.
 
         on_evaluation(record), if given, is called after every evaluation (the Optuna trial
-        reports to its pruner there); log, a TrainingLog, gets a row per update."""
+        reports to its pruner there); log, a TrainingLog, gets a row per update.
+
+        The article printed a line per episode, saved every 5 episodes and called gc.collect()
+        after each; late in a run hundreds of episodes end every second, which would flood the
+        screen and the disk, and nothing here makes garbage that needs the collector. A line and
+        a checkpoint come with each evaluation instead, every EVAL_INTERVAL env steps."""
         config = self.config
         start = time.perf_counter()
         next_eval = self.next_evaluation_step()
@@ -729,7 +745,8 @@ class REINFORCE:
         if self.config['NORMALIZE_ADVANTAGES'] and len(advantages) > 1:
             # A_t <- (A_t - mean(A)) / std(A), across the whole batch: the article standardised
             # within one episode, which for MountainCar's constant -1 rewards leaves a signal
-            # that depends only on the time step t.
+            # that depends only on the time step t. The 1e-8 (the article: 1e-9; either is lost
+            # in float32 beside a real std) only guards against a batch whose A_t are all equal.
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
         return advantages
 
@@ -838,7 +855,8 @@ class EpisodeRecorder:
 def chunks(lengths, device):
     """The steps of whole episodes laid end to end, in groups of at most UPDATE_CHUNK steps (a
     longer episode is a group of its own): each group's indices, its episodes' lengths, and its
-    share of all the steps (the weights that make the groups' mean losses add up to the batch's)."""
+    share of all the steps, n_k / N. The weights make the groups' mean losses add up to the
+    batch's: sum_k (n_k / N) * (1 / n_k) sum_{t in k} l_t = (1 / N) sum_t l_t."""
     groups = [[]]
     for length in lengths:
         if groups[-1] and sum(groups[-1]) + length > UPDATE_CHUNK:
@@ -1030,6 +1048,8 @@ class Optimizer:
         refuse_past_the_budget(trial, self.config['FINETUNE_TRIALS'])
         # Every trial spends its whole budget (no STOP_RETURN) and evaluates in full (no
         # EVAL_GIVE_UP: a given-up evaluation is only a bound, and the pruner compares values).
+        # The article trained each trial for 100 episodes; ours, FINETUNE_STEPS env steps per
+        # seed, the same work for every trial (episodes shrink from thousands of steps to ~110).
         config = {**self.config, **self.suggest_flags(trial), 'STOP_RETURN': None,
                   'EVAL_GIVE_UP': False}
         scores = []
@@ -1118,7 +1138,8 @@ class Optimizer:
 
 def choose_hyperparameters(config, tuned_params=None):
     """The config of the training run: the tuned flags of the study just run or of PARAMS_PATH
-    (LOAD_PARAMS=True) in place of the flags' own values, or the flags as they are."""
+    (LOAD_PARAMS=True) in place of the flags' own values, or the flags as they are. (These were
+    the branches of the article's optimize(), which loaded the params only when TRAIN=False.)"""
     if tuned_params is not None:
         params, source = tuned_params, 'the study just run'
     elif config['LOAD_PARAMS']:
@@ -1492,7 +1513,7 @@ def make_training_envs(config):
     # next to nothing to learn from.
     limit = config['TRAIN_TIME_LIMIT']
     # Gymnasium's passive env checker validates an env's API on its first steps, then only adds
-    # a wrapper call to every step: off for the training envs (12% faster), on for evaluation.
+    # a wrapper call to every step: off for the training envs (faster), on for evaluation.
     return [make_env(config['ENV_ID'], frames=config['POLICY'] == 'cnn',
                      max_episode_steps=-1 if limit is None else limit, disable_env_checker=True)
             for _ in range(config['NUM_ENVS'])]
@@ -1538,8 +1559,7 @@ def build_trainer(config, device):
     seed_everything(config['SEED'])
     # Fixed thread counts, not the machine's: the count changes how float sums are split, and so
     # the whole run. One thread outside updates (see REINFORCE.train): with two everywhere, the
-    # second spun on its core between calls, and two runs side by side on two cores ran ten
-    # times slower.
+    # second spun on its core between calls (README: Throughput).
     torch.set_num_threads(1)
     envs = make_training_envs(config)
     policy, value = build_networks(config, envs[0], device)
