@@ -208,7 +208,8 @@ class Policy(nn.Module):
 
 
 class PolicyNetwork(Policy):
-    """4.2: pi(a|s; theta), a 3-layer MLP from a raw observation to action probabilities."""
+    """4.2: pi(a|s; theta), a 3-layer MLP from a raw observation to action probabilities.
+    (The article's also took the device and moved itself there; build_networks does that.)"""
 
     def __init__(self, state_dim, action_dim, hidden_dim=128, obs_low=None, obs_high=None,
                  hide_velocity=False):
@@ -248,8 +249,8 @@ def sample_categorical(action_probs, rng):
     """a ~ Categorical(action_probs) for every row, by inverse-CDF sampling with u ~ U(0, 1): a is
     the first action with P(A <= a) >= u, that is the number of actions before it whose
     cumulative probability is below u. The last action's cumulative probability (1, up to
-    rounding) is left out, so rounding can never give an action past the last. numpy does this
-    in a quarter of the time that Categorical.sample (torch.multinomial) takes on a batch of 32."""
+    rounding) is left out, so rounding can never give an action past the last. The article
+    called torch.multinomial once per step; on a batch of a few states numpy is faster."""
     u = rng.random((len(action_probs), 1))
     return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
 
@@ -318,7 +319,8 @@ class RNNPolicyNetwork(Policy):
     carries what the observations so far say: with HIDE_VELOCITY, where the car is going.
 
     While envs are stepped, self.memory holds one row of (h, c) per env (start, forget); the
-    update runs the LSTM over each whole episode from an empty memory."""
+    update runs the LSTM over each whole episode from an empty memory. The article's LSTM read
+    the raw observation; here a linear layer first turns the scaled one into 128 features."""
 
     def __init__(self, state_dim, action_dim, hidden_dim=128, obs_low=None, obs_high=None,
                  hide_velocity=False):
@@ -368,7 +370,9 @@ class CNNPolicyNetwork(PolicyNetwork):
     """3.1.1: pi(a|frames; theta), a convolutional network over the env's own rendered frames,
     the last FRAME_STACK of them, gray and 8 times smaller (make_env(frames=True)): one frame
     shows where the car is, only two show where it is going. Its distribution and sample are
-    PolicyNetwork's; only the layers before the logits differ."""
+    PolicyNetwork's; only the layers before the logits differ. It is smaller than the article's
+    (the Atari network: three convolutions of 32, 64, 64 filters and 512 units, 2.4M
+    multiply-adds a frame here, against 0.7M): the CPU that runs it also renders every frame."""
     frames = True
 
     def __init__(self, frame_shape, action_dim, hidden_dim=128):
@@ -384,8 +388,7 @@ class CNNPolicyNetwork(PolicyNetwork):
 def frame_encoder(frame_shape, hidden_dim):
     """Two convolutions and a linear layer, from a stack of frames (uint8, 0..255) to hidden_dim
     features: the convolutions find the car and how it moved between the frames."""
-    n_frames, height, width = frame_shape
-    conv = nn.Sequential(nn.Conv2d(n_frames, 16, kernel_size=8, stride=4), nn.ReLU(),
+    conv = nn.Sequential(nn.Conv2d(frame_shape[0], 16, kernel_size=8, stride=4), nn.ReLU(),
                          nn.Conv2d(16, 32, kernel_size=4, stride=2), nn.ReLU(), nn.Flatten())
     n_features = conv(torch.zeros(1, *frame_shape)).shape[1]
     return nn.Sequential(conv, nn.Linear(n_features, hidden_dim), nn.ReLU())
@@ -465,8 +468,8 @@ class REINFORCE:
         self.envs = envs
         self.policy_network = policy_network
         # The policy that evaluations score and the checkpoint saves: a running average of the
-        # trained weights (Polyak averaging). Each noisy update moves the greedy policy; late in
-        # training its evaluations swung from -104 to below -110 from one to the next.
+        # trained weights (Polyak averaging). Each noisy update moves the greedy policy; the
+        # average moves less (README: How it works, 10).
         self.average_policy = copy.deepcopy(policy_network)
         self.value_network = value_network
         self.config = config
@@ -486,6 +489,8 @@ class REINFORCE:
         self.validation_episodes = 0  # validation seeds used so far
         self.observations = None   # the current observation of every env
         self.recorders = None      # the episode in progress in every env
+        # The article's __init__ also loaded MODEL_PATH whenever it existed, so that every run
+        # silently went on from the last one; here that is RESUME=True (load_checkpoint).
 
     # --- the training loop -------------------------------------------------------------------
 
@@ -667,6 +672,7 @@ class REINFORCE:
 
     def update_policy(self, episodes):
         """One gradient step of the policy (and of the baseline) on a batch of episodes."""
+        # The batch laid end to end, and G_t for every step (3.2)
         observations = torch.from_numpy(np.concatenate([e.observations for e in episodes]))
         actions = torch.from_numpy(np.concatenate([e.actions for e in episodes]))
         final_values = self.final_values(episodes)
@@ -675,6 +681,7 @@ class REINFORCE:
              for e, v in zip(episodes, final_values)]))
         observations, actions, returns = (x.to(self.device) for x in (observations, actions, returns))
 
+        # The baseline b(s_t) (and its gradient), then A_t = G_t - b(s_t)
         self.optimizer.zero_grad()
         self.value_optimizer.zero_grad()
         lengths = [len(e.rewards) for e in episodes]
@@ -697,6 +704,7 @@ class REINFORCE:
             (policy_loss * weight).backward()
             entropy += chunk_entropy.item() * weight
             loss += policy_loss.item() * weight
+        # theta <- theta - lr * Adam(grad loss): a step up the estimated policy gradient
         self.check_finite('policy loss', loss)
         self.optimizer.step()
         self.check_finite('policy weights', self.policy_network)
@@ -793,6 +801,11 @@ class REINFORCE:
 
     def load_checkpoint(self, path):
         checkpoint = read_checkpoint(path)
+        trained = checkpoint.get('policy_class', 'PolicyNetwork')
+        if trained != type(self.policy_network).__name__:
+            raise UsageError(f"RESUME: {path} holds a {trained}, the flags make a "
+                             f"{type(self.policy_network).__name__}; give the POLICY and ENV_ID it "
+                             f"was trained with, or start afresh with RESUME=False")
         if checkpoint['network']['hidden_dim'] != self.config['HIDDEN_DIM']:
             raise UsageError(f"RESUME: {path} has HIDDEN_DIM={checkpoint['network']['hidden_dim']}; "
                              f"run with that HIDDEN_DIM or start afresh with RESUME=False")
@@ -817,8 +830,9 @@ class REINFORCE:
 
 
 class EpisodeRecorder:
-    """The steps of one episode in progress, kept as packed float32 (no Python object per step),
-    so that an episode of tens of thousands of steps costs kilobytes, not megabytes."""
+    """The steps of one episode in progress, kept as packed numbers (float32 features, or uint8
+    pixels; no Python object per step), so that an episode of tens of thousands of steps costs
+    kilobytes, not megabytes."""
 
     def __init__(self, first_update, observation_space, continuous=False):
         self.first_update = first_update
@@ -1161,19 +1175,7 @@ def run(config):
     """Does what the flags ask, and returns a summary dict (the benchmarks read it)."""
     device, why = choose_device(config['DEVICE'], config['POLICY'])
     print(f"Device: {device} ({why})")
-    if config['RENDER_MODE'] == 'human' and not has_display():
-        raise UsageError("RENDER_MODE=human: no display here (no DISPLAY or WAYLAND_DISPLAY, or "
-                         "SDL_VIDEODRIVER=dummy); use RENDER_MODE=None and watch the video at VIDEO_PATH")
-    # Check the files this run will read before doing any work.
-    if (not config['TRAIN'] and not config['FINETUNE']) or config['RESUME']:
-        read_checkpoint(config['MODEL_PATH'])
-    if config['LOAD_PARAMS'] and not config['FINETUNE']:
-        load_params(config['PARAMS_PATH'], config)
-    # ... and that the files it will write can be written, before hours of training.
-    for flag in files_written(config):
-        check_writable(flag, config[flag])
-        remove_stale_temporaries(config[flag])
-
+    check_before_any_work(config)
     tuned = None
     if config['FINETUNE']:
         tuned = Optimizer(config, device).optimize(config['FINETUNE_TRIALS'])
@@ -1184,34 +1186,49 @@ def run(config):
     summary = {'config': plain_config(config)}
     if config['TRAIN']:
         config = choose_hyperparameters(config, tuned)
-        trainer = build_trainer(config, device)
-        if config['RESUME']:
-            trainer.load_checkpoint(config['MODEL_PATH'])
-            print(f"Resuming from {config['MODEL_PATH']}: {trainer.episode:,} episodes, "
-                  f"{trainer.env_steps:,} steps")
-        print(f"Training on {config['NUM_ENVS']} x {config['ENV_ID']} "
-              f"(training time limit {config['TRAIN_TIME_LIMIT']} steps), "
-              f"an update per {config['EPISODES_PER_UPDATE']} episodes"
-              + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
-        started = time.perf_counter()
-        with open_training_log(config, trainer) as log:
-            summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
-                                               config['MAX_TRAIN_SECONDS'],
-                                               save_model=config['SAVE_MODEL'], log=log)
-        summary['train_seconds'] = time.perf_counter() - started
-        summary['env_steps'] = trainer.env_steps
-        close_envs(trainer.envs)
-        if config['SAVE_MODEL']:
-            print(f"Saved model to {config['MODEL_PATH']}")
-        policy = trainer.average_policy.eval()
+        policy = train_policy(config, device, summary)
     else:
-        checkpoint = read_checkpoint(config['MODEL_PATH'])
-        policy = policy_from_checkpoint(checkpoint, config['MODEL_PATH']).to(device)
-        # evaluated on the env it was trained on, whatever ENV_ID says now
-        trained_on = checkpoint['config'].get('ENV_ID', config['ENV_ID'])
-        config = {**config, 'ENV_ID': trained_on}
-        print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {trained_on})")
+        config, policy = load_trained_policy(config, device)
+    evaluate_and_film(policy, config, device, summary)
+    return summary
 
+
+def train_policy(config, device, summary):
+    """A REINFORCE run (or the rest of one, RESUME=True); returns the policy it trained."""
+    trainer = build_trainer(config, device)
+    if config['RESUME']:
+        trainer.load_checkpoint(config['MODEL_PATH'])
+        print(f"Resuming from {config['MODEL_PATH']}: {trainer.episode:,} episodes, "
+              f"{trainer.env_steps:,} steps")
+    print(f"Training on {config['NUM_ENVS']} x {config['ENV_ID']} "
+          f"(training time limit {config['TRAIN_TIME_LIMIT']} steps), "
+          f"an update per {config['EPISODES_PER_UPDATE']} episodes"
+          + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
+    started = time.perf_counter()
+    with open_training_log(config, trainer) as log:
+        summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
+                                           config['MAX_TRAIN_SECONDS'],
+                                           save_model=config['SAVE_MODEL'], log=log)
+    summary['train_seconds'] = time.perf_counter() - started
+    summary['env_steps'] = trainer.env_steps
+    close_envs(trainer.envs)
+    if config['SAVE_MODEL']:
+        print(f"Saved model to {config['MODEL_PATH']}")
+    return trainer.average_policy.eval()
+
+
+def load_trained_policy(config, device):
+    """TRAIN=False: the policy at MODEL_PATH, and the config with the env it was trained on
+    (whatever ENV_ID says now)."""
+    checkpoint = read_checkpoint(config['MODEL_PATH'])
+    policy = policy_from_checkpoint(checkpoint, config['MODEL_PATH']).to(device)
+    trained_on = checkpoint['config'].get('ENV_ID', config['ENV_ID'])
+    print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {trained_on})")
+    return {**config, 'ENV_ID': trained_on}, policy
+
+
+def evaluate_and_film(policy, config, device, summary):
+    """The final evaluation on the test seeds, its verdict, the video, and the summary."""
     result = evaluate_policy(policy, config['ENV_ID'], config['EVAL_EPISODES'], config['TEST_SEED'], device)
     summary['evaluation'] = result
     threshold = reward_threshold(config['ENV_ID'])
@@ -1227,7 +1244,6 @@ def run(config):
         summary['video_frames'] = frames
         print(f"Saved video of one greedy episode ({frames} frames) to {config['VIDEO_PATH']}")
     print_summary(config, summary, type(policy).__name__, verdict, threshold)
-    return summary
 
 
 def open_training_log(config, trainer):
@@ -1400,6 +1416,24 @@ def check_config(config):
     require(config['POLICY'] == 'mlp' or config['ENV_ID'] == 'MountainCar-v0',
             f"POLICY={config['POLICY']}: written for MountainCar-v0's discrete actions; use POLICY=mlp")
     check_seed_ranges(config)
+
+
+def check_before_any_work(config):
+    """Refuses, before any work, what check_config cannot see: a missing display, files this run
+    will read that are not what they should be, and files it will write that cannot be."""
+    if config['RENDER_MODE'] == 'human' and not has_display():
+        raise UsageError("RENDER_MODE=human: no display here (no DISPLAY or WAYLAND_DISPLAY, or "
+                         "SDL_VIDEODRIVER=dummy); use RENDER_MODE=None and watch the video at VIDEO_PATH")
+    if (not config['TRAIN'] and not config['FINETUNE']) or config['RESUME']:
+        checkpoint = read_checkpoint(config['MODEL_PATH'])
+        if config['RENDER_MODE'] == 'human' and checkpoint.get('policy_class') == 'CNNPolicyNetwork':
+            raise UsageError("RENDER_MODE=human: a CNNPolicyNetwork renders its frames off-screen; "
+                             "watch the video at VIDEO_PATH")
+    if config['LOAD_PARAMS'] and not config['FINETUNE']:
+        load_params(config['PARAMS_PATH'], config)
+    for flag in files_written(config):
+        check_writable(flag, config[flag])
+        remove_stale_temporaries(config[flag])
 
 
 def check_seed_ranges(config):

@@ -444,3 +444,13 @@ def test_a_nearly_full_disk_is_refused(tmp_path, monkeypatch):
     with pytest.raises(main.UsageError, match=r'MODEL_PATH=.*less than 16 MiB free'):
         main.check_writable('MODEL_PATH', str(tmp_path / 'm.pth'))
     assert os.listdir(tmp_path) == []
+
+
+def test_resume_with_another_policy_is_refused(tiny, tmp_path):
+    model = tmp_path / 'm.pth'
+    assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
+    before = model.read_bytes()
+    result = run_main([*tiny, 'POLICY=lstm', 'RESUME=True', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'],
+                      tmp_path)
+    assert result.returncode == 2 and 'holds a PolicyNetwork' in result.stderr
+    assert model.read_bytes() == before
