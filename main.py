@@ -1702,7 +1702,7 @@ def draw_learning_curve(rows, path, env_id):
         top.axhline(best, color='C3', linestyle=':', label=f"best achievable (about {best:g})")
     top.set_ylabel('greedy return')
     top.set_title(f'REINFORCE on {env_id}')
-    top.legend(loc='lower right', fontsize=8)
+    top.legend(loc='upper left', fontsize=8)     # the corner a rising curve leaves empty
     middle.plot(steps, [r['return'] for r in rows], color='C1', linewidth=0.8)
     middle.set_ylabel('training return')
     bottom.plot(steps, [r['length'] for r in rows], color='C4', linewidth=0.8)
