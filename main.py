@@ -126,10 +126,12 @@ FLAGS = [name for name in globals() if name.isupper()]
 # these replace them, unless given on the command line. MountainCarContinuous-v0 (the Gaussian
 # policy): its rewards are not all -1, so an evaluation cannot give up early; its best policies
 # score ~94, so stop at 93 (threshold 90). POLICY='cnn': every step renders a frame (~3 ms), so
-# it trains for 20 minutes, and evaluates on fewer episodes.
+# it trains for 20 minutes and evaluates on fewer episodes; at the MLP's learning rates it
+# collapsed onto one action within minutes (README: the CNN).
 VARIANT_DEFAULTS = {
     ('ENV_ID', 'MountainCarContinuous-v0'): {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
-    ('POLICY', 'cnn'): {'MAX_TRAIN_SECONDS': 1200.0, 'EVAL_EPISODES': 20},
+    ('POLICY', 'cnn'): {'MAX_TRAIN_SECONDS': 1200.0, 'EVAL_EPISODES': 20,
+                        'LEARNING_RATE': 2.5e-4, 'VALUE_LEARNING_RATE': 2.5e-4},
 }
 ENV_IDS = ('MountainCar-v0', 'MountainCarContinuous-v0')
 
@@ -1464,6 +1466,9 @@ def help_text():
              "Trains REINFORCE on MountainCar-v0 (see README.md). Flags, with their defaults:"]
     for name, value in default_config().items():
         lines.append(f"  {name + '=' + repr(value):<34} {comments.get(name, '')}")
+    lines.append("Defaults that differ for another env or policy (unless given):")
+    for (flag, value), defaults in VARIANT_DEFAULTS.items():
+        lines.append(f"  {flag}={value}: " + ", ".join(f"{k}={v!r}" for k, v in defaults.items()))
     return "\n".join(lines)
 
 
@@ -1686,14 +1691,13 @@ def draw_learning_curve(rows, path, env_id):
                                                  gridspec_kw={'height_ratios': [2, 1, 1]})
     complete = [r for r in evaluated if r['eval_complete']]
     given_up = [r for r in evaluated if not r['eval_complete']]
-    x = np.array([r['env_steps'] for r in complete])
-    mean = np.array([r['eval_mean'] for r in complete])
-    std = np.array([r['eval_std'] for r in complete])
-    top.plot(x, mean, 'o-', color='C0', markersize=3, label='greedy evaluation (mean +- std)')
-    top.fill_between(x, mean - std, mean + std, color='C0', alpha=0.2)
+    # the mean only: the spread of single returns (the std, in the log) is ~10 on MountainCar,
+    # wider than the changes the curve is there to show
+    top.plot([r['env_steps'] for r in complete], [r['eval_mean'] for r in complete], 'o-',
+             color='C0', markersize=3, label='greedy evaluation (mean return)')
     if given_up:
         top.plot([r['env_steps'] for r in given_up], [r['eval_mean'] for r in given_up], 'v',
-                 color='C0', alpha=0.4, markersize=4, label='given up: below this')
+                 color='C0', alpha=0.4, markersize=4, label='given up: somewhere below this')
     threshold = reward_threshold(env_id)
     if threshold is not None:
         top.axhline(threshold, color='C2', linestyle='--', label=f"the env's threshold ({threshold:g})")
@@ -1704,6 +1708,7 @@ def draw_learning_curve(rows, path, env_id):
     top.set_title(f'REINFORCE on {env_id}')
     top.legend(loc='upper left', fontsize=8)     # the corner a rising curve leaves empty
     middle.plot(steps, [r['return'] for r in rows], color='C1', linewidth=0.8)
+    middle.set_yscale('symlog', linthresh=100)    # early returns are -10,000, late ones -110
     middle.set_ylabel('training return')
     bottom.plot(steps, [r['length'] for r in rows], color='C4', linewidth=0.8)
     bottom.set_yscale('log')
