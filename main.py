@@ -547,7 +547,8 @@ class REINFORCE:
                 result = self.validate(pass_mark=pass_mark) if evaluating else None
                 if log is not None and episodes:
                     log.add(self.log_row(episodes, stats, seconds, result))
-                self.progress.update(self.env_steps, result)
+                self.progress.update(self.env_steps, **({} if result is None else {
+                    'eval': f"{result['mean']:.1f}", 'success': f"{result['success']:.0%}"}))
                 if not evaluating:
                     continue     # back to collecting
                 next_eval = self.next_evaluation_step()
@@ -1108,12 +1109,14 @@ class Optimizer:
         print(f"Optimizing hyperparameters: study '{config['STUDY_NAME']}' in {config['STORAGE']}, "
               f"{n_trials} trials of {config['FINETUNE_SEEDS']} x {config['FINETUNE_STEPS']:,} "
               f"steps; {len(counted_trials(study))} there already", flush=True)
-        while True:
-            rerun_lost_trials(study, config['HEARTBEAT_SECONDS'])
-            if len(counted_trials(study)) >= n_trials:
-                break
-            study.optimize(self.objective, n_trials=1, catch=(TrainingDiverged, StudyFull),
-                           callbacks=[lambda study, trial: self.print_trial(study, trial, n_trials)])
+        self.progress = Progress(n_trials, len(finished_trials(study)), quiet=False, unit='trial')
+        with self.progress:
+            while True:
+                rerun_lost_trials(study, config['HEARTBEAT_SECONDS'])
+                if len(counted_trials(study)) >= n_trials:
+                    break
+                study.optimize(self.objective, n_trials=1, catch=(TrainingDiverged, StudyFull),
+                               callbacks=[lambda study, trial: self.print_trial(study, trial, n_trials)])
         running = [t.number for t in study.get_trials(states=(TrialState.RUNNING,))]
         print(f"The study holds its {n_trials} trials"
               + (f"; trials {running} are still running in other workers" if running else ""))
@@ -1145,11 +1148,13 @@ class Optimizer:
         complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
         best = max(complete, key=lambda t: t.value) if complete else None
         label = ' (the flags as given)' if trial.user_attrs.get('the flags as given') else ''
-        print(f"Trial {trial.number}{label}: {outcome} | {format_flags(trial.params)}\n"
-              f"  {finished} of {n_trials} trials done"
-              + (f", best {best.value:.1f} (trial {best.number})" if best else "")
-              + (f", {per_minute:.2f} trials/min, about {(n_trials - finished) / per_minute:.0f} min "
-                 f"left" if per_minute > 0 else ""), flush=True)
+        self.progress.print(
+            f"Trial {trial.number}{label}: {outcome} | {format_flags(trial.params)}\n"
+            f"  {finished} of {n_trials} trials done"
+            + (f", best {best.value:.1f} (trial {best.number})" if best else "")
+            + (f", {per_minute:.2f} trials/min, about {(n_trials - finished) / per_minute:.0f} min "
+               f"left" if per_minute > 0 else ""))
+        self.progress.update(finished, **({'best': f"{best.value:.1f}"} if best else {}))
 
 
 def choose_hyperparameters(config, tuned_params=None):
@@ -1721,23 +1726,24 @@ def draw_learning_curve(rows, path, env_id):
 
 
 class Progress:
-    """What training shows as it goes. On a terminal: a live tqdm bar (env steps against the
-    budget, the latest evaluation and its success rate, steps/s) under the lines it prints.
-    Elsewhere (a log file, CI): the lines only, one per evaluation. quiet: nothing at all."""
+    """What long work shows as it goes. On a terminal: a live tqdm bar (training: env steps
+    against the budget, steps/s, the latest evaluation and its success rate; a study: trials,
+    the best so far) under the lines it prints. Elsewhere (a log file, CI): the lines only.
+    quiet: nothing at all."""
 
-    def __init__(self, total, done, quiet):
+    def __init__(self, total, done, quiet, unit='step'):
         self.quiet, self.done = quiet, done
         self.bar = None
         if not quiet and sys.stdout.isatty():
             from tqdm import tqdm      # comes with optuna
-            self.bar = tqdm(total=total, initial=done, unit='step', unit_scale=True,
+            self.bar = tqdm(total=total, initial=done, unit=unit, unit_scale=unit == 'step',
                             dynamic_ncols=True, leave=False)
 
-    def update(self, done, evaluation=None):
+    def update(self, done, **figures):
+        """done so far, and figures to show beside the bar (e.g. eval='-104.2')."""
         if self.bar is not None:
-            if evaluation is not None:
-                self.bar.set_postfix(eval=f"{evaluation['mean']:.1f}",
-                                     success=f"{evaluation['success']:.0%}", refresh=False)
+            if figures:
+                self.bar.set_postfix(figures, refresh=False)
             self.bar.update(done - self.done)
         self.done = done
 
