@@ -558,11 +558,7 @@ class REINFORCE:
                 if on_evaluation is not None:
                     on_evaluation(record)
                 rate = (self.env_steps - last_line[1]) / (time.perf_counter() - last_line[0])
-                self.progress.print(progress_line(record, recent, rate, stats))
-                if threshold is not None and result['mean'] >= threshold and \
-                        all(r['mean'] < threshold for r in self.history[:-1]):
-                    self.progress.print(f"  first evaluation at or above the env's threshold "
-                                        f"({threshold:g}) after {self.env_steps:,} steps, {seconds:.1f} s")
+                self.print_evaluation(record, recent, rate, stats, threshold)
                 recent, last_line = [], (time.perf_counter(), self.env_steps)
                 stopping = self.reached_stop_return(result)
                 # Checkpoint after the confirmation, so that it knows the seeds that one used.
@@ -577,6 +573,14 @@ class REINFORCE:
                                         "(TRAINING_EPISODES, MAX_ENV_STEPS or MAX_TRAIN_SECONDS)")
                     break
         return self.history
+
+    def print_evaluation(self, record, recent, steps_per_second, stats, threshold):
+        """The progress line of an evaluation, and a note the first time it reaches threshold."""
+        self.progress.print(progress_line(record, recent, steps_per_second, stats))
+        if threshold is not None and record['mean'] >= threshold and \
+                all(r['mean'] < threshold for r in self.history[:-1]):
+            self.progress.print(f"  first evaluation at or above the env's threshold ({threshold:g}) "
+                                f"after {record['env_steps']:,} steps, {record['seconds']:.1f} s")
 
     def next_evaluation_step(self):
         """The next multiple of EVAL_INTERVAL: runs with other batch sizes evaluate at the same
