@@ -1215,13 +1215,14 @@ def train_policy(config, device, summary):
           f"(training time limit {config['TRAIN_TIME_LIMIT']} steps), "
           f"an update per {config['EPISODES_PER_UPDATE']} episodes"
           + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
-    started = time.perf_counter()
+    started, steps_before = time.perf_counter(), trainer.env_steps
     with open_training_log(config, trainer) as log:
         summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
                                            config['MAX_TRAIN_SECONDS'],
                                            save_model=config['SAVE_MODEL'], log=log)
     summary['train_seconds'] = time.perf_counter() - started
     summary['env_steps'] = trainer.env_steps
+    summary['env_steps_this_run'] = trainer.env_steps - steps_before
     close_envs(trainer.envs)
     if config['SAVE_MODEL']:
         print(f"Saved model to {config['MODEL_PATH']}")
@@ -1278,14 +1279,17 @@ def files_written(config):
 def print_summary(config, summary, policy_name, verdict, threshold):
     """The run in a few lines: what was trained, how long, how well, and the files written."""
     defaults = default_config()
-    changed = [f"{k}={v}" for k, v in config.items() if k in defaults and v != defaults[k]]
+    changed = [f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+               for k, v in config.items() if k in defaults and v != defaults[k]]
     files = [config[flag] for flag in files_written(config)]
     result = summary['evaluation']
     print("Summary:")
     print(f"  {'trained' if config['TRAIN'] else 'evaluated'} {policy_name} on {config['ENV_ID']}; "
           f"flags changed: {', '.join(changed) or 'none'}")
     if config['TRAIN']:
-        print(f"  {summary['env_steps']:,} env steps in {summary['train_seconds']:.0f} s of training")
+        resumed = summary['env_steps'] - summary['env_steps_this_run']
+        print(f"  {summary['env_steps_this_run']:,} env steps in {summary['train_seconds']:.0f} s of "
+              f"training" + (f", {summary['env_steps']:,} with the run it resumed" if resumed else ""))
     print(f"  greedy mean return {result['mean']:.2f} over {len(result['returns'])} test episodes: "
           f"{verdict} the threshold of {threshold:g}")
     print(f"  files written: {', '.join(files) or 'none'}")

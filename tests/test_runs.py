@@ -119,6 +119,9 @@ def test_train_save_load_and_resume(tiny, tmp_path):
     resumed = torch.load(model, weights_only=True)
     assert f"Resuming from {model}: {checkpoint['episode']:,} episodes" in result.stdout
     assert resumed['episode'] >= 32 and resumed['env_steps'] > checkpoint['env_steps']
+    this_run = resumed['env_steps'] - checkpoint['env_steps']
+    assert f"  {this_run:,} env steps in " in result.stdout
+    assert f"{resumed['env_steps']:,} with the run it resumed" in result.stdout
 
 
 def test_resume_loads_weights_and_optimizer(tiny, tmp_path):
