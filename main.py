@@ -127,9 +127,11 @@ FLAGS = [name for name in globals() if name.isupper()]
 # policy): its rewards are not all -1, so an evaluation cannot give up early; its best policies
 # score ~94, so stop at 93 (threshold 90). POLICY='cnn': every step renders a frame (~3 ms), so
 # it trains for 20 minutes and evaluates on fewer episodes; at the MLP's learning rates it
-# collapsed onto one action within minutes (README: the CNN).
+# collapsed onto one action within minutes (README: the CNN). POLICY='lstm': the same collapse;
+# these did best in 20 minutes (README: the LSTM).
 VARIANT_DEFAULTS = {
     ('ENV_ID', 'MountainCarContinuous-v0'): {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
+    ('POLICY', 'lstm'): {'MAX_TRAIN_SECONDS': 1200.0, 'LEARNING_RATE': 6e-4, 'ENTROPY_COEF': 0.02},
     ('POLICY', 'cnn'): {'MAX_TRAIN_SECONDS': 1200.0, 'EVAL_EPISODES': 20,
                         'LEARNING_RATE': 2.5e-4, 'VALUE_LEARNING_RATE': 2.5e-4},
 }
@@ -2089,9 +2091,14 @@ def open_study(config):
     for attempt in range(3):
         try:
             backend = make_storage(storage)
-            backend.get_all_studies()      # reads it whole: a garbage file fails here, untouched
-            study = optuna.create_study(study_name=config['STUDY_NAME'], storage=backend,
-                                        direction='maximize', load_if_exists=True, pruner=pruner)
+            # reads it whole: a garbage file fails here, untouched
+            names = [s.study_name for s in backend.get_all_studies()]
+            if config['STUDY_NAME'] in names:     # loaded, not created again: create_study would
+                study = optuna.load_study(study_name=config['STUDY_NAME'], storage=backend,
+                                          pruner=pruner)    # append an entry to the journal
+            else:
+                study = optuna.create_study(study_name=config['STUDY_NAME'], storage=backend,
+                                            direction='maximize', load_if_exists=True, pruner=pruner)
             trials = study.trials
             break
         except Exception as e:    # a storage that is not one is the user's input, not our bug

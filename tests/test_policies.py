@@ -211,6 +211,9 @@ def test_a_cnn_run_end_to_end_and_its_checkpoint_evaluated_as_trained(tiny, tmp_
 def test_cnn_defaults_and_refusals():
     assert main.parse_flags(['POLICY=cnn'])['MAX_TRAIN_SECONDS'] == 1200.0
     assert main.parse_flags(['POLICY=cnn', 'MAX_TRAIN_SECONDS=60'])['MAX_TRAIN_SECONDS'] == 60.0
+    assert main.parse_flags(['POLICY=lstm'])['LEARNING_RATE'] == 6e-4
+    assert main.parse_flags(['POLICY=lstm', 'LEARNING_RATE=1e-3'])['LEARNING_RATE'] == 1e-3
+    assert main.parse_flags([])['LEARNING_RATE'] == main.LEARNING_RATE
     with pytest.raises(main.UsageError, match='HIDE_VELOCITY=True'):
         main.parse_flags(['POLICY=cnn', 'HIDE_VELOCITY=True'])
     with pytest.raises(main.UsageError, match='RENDER_MODE=human'):

@@ -59,9 +59,11 @@ def test_a_tiny_study_end_to_end_then_continued_then_loaded(tiny, tmp_path):
 
     # A rerun continues the study: with the same budget nothing is left to do, with a larger
     # one it runs only the missing trials.
+    journal = (tmp_path / 'study.log').read_bytes()
     result = run_main(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=3'), tmp_path)
     assert result.returncode == 0 and '3 there already' in result.stdout
     assert 'trials done' not in result.stdout
+    assert (tmp_path / 'study.log').read_bytes() == journal     # a full study is only read
     result = run_main(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=4'), tmp_path)
     assert result.returncode == 0 and result.stdout.count('trials done') == 1
     assert len(main.counted_trials(load_study(tmp_path / 'study.log'))) == 4
