@@ -80,7 +80,7 @@ EVAL_EPISODES = 100           # greedy episodes in each evaluation, on seeds nev
 
 # Budgets: training stops at whichever comes first
 MAX_ENV_STEPS = 20_000_000    # most environment steps of training
-MAX_TRAIN_SECONDS = 540.0     # most seconds of training (keeps a default run under 10 minutes)
+MAX_TRAIN_SECONDS = 540.0     # most seconds of training, checked after each update (a default run: < 10 min)
 STOP_RETURN = -105.0          # stop once an evaluation averages at least this; None: never
 CONFIRM_EPISODES = 500        # greedy episodes, on fresh seeds, that must confirm STOP_RETURN
 EVAL_INTERVAL = 50_000        # evaluate (and print a line) every this many env steps
