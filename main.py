@@ -66,7 +66,7 @@ LEARNING_RATE = 1.26e-3       # Adam learning rate of the policy network
 # What a real run needs. Paths are relative to the working directory, as for any command-line
 # tool (the article's were relative to main.py's folder, and its params file model/params.pkl).
 SEED = 0                      # seeds python, numpy, torch, the action sampler and the training envs
-DEVICE = 'auto'               # 'auto' (cpu; cuda for POLICY='cnn' where there is one), 'cpu', 'cuda', 'mps'
+DEVICE = 'auto'               # 'auto' (cpu; for POLICY='cnn', cuda if any), 'cpu', 'cuda', 'mps'
 THREADS = 2                   # CPU threads of PyTorch in an update (a run depends on it, as on SEED)
 ENV_ID = 'MountainCar-v0'     # the Gymnasium environment
 MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=False and RESUME
@@ -80,7 +80,7 @@ EVAL_EPISODES = 100           # greedy episodes in each evaluation, on seeds nev
 
 # Budgets: training stops at whichever comes first
 MAX_ENV_STEPS = 20_000_000    # most environment steps of training
-MAX_TRAIN_SECONDS = 540.0     # most seconds of training, checked after each update (a default run: < 10 min)
+MAX_TRAIN_SECONDS = 540.0     # most seconds of training, checked after each update (< 10 min)
 STOP_RETURN = -105.0          # stop once an evaluation averages at least this; None: never
 CONFIRM_EPISODES = 500        # greedy episodes, on fresh seeds, that must confirm STOP_RETURN
 EVAL_INTERVAL = 50_000        # evaluate (and print a line) every this many env steps
@@ -528,7 +528,8 @@ class REINFORCE:
                 if ctrl_c:
                     if save_model:
                         self.save_checkpoint(config['MODEL_PATH'])
-                        self.progress.print(f"Interrupted: saved the checkpoint to {config['MODEL_PATH']}")
+                        self.progress.print(f"Interrupted: saved the checkpoint to "
+                                            f"{config['MODEL_PATH']}")
                     raise KeyboardInterrupt
                 # Collect: run the policy until enough episodes have finished ...
                 episodes = self.collect_episodes(config['EPISODES_PER_UPDATE'], config['UPDATE_STEPS'],
