@@ -457,3 +457,33 @@ def test_resume_with_another_policy_is_refused(tiny, tmp_path):
                       tmp_path)
     assert result.returncode == 2 and 'holds a PolicyNetwork' in result.stderr
     assert model.read_bytes() == before
+
+
+def test_on_a_terminal_a_progress_bar_runs_under_the_lines(tiny, tmp_path):
+    import fcntl
+    import pty
+    import struct
+    import subprocess
+    import sys
+    import termios
+    from conftest import ROOT
+    leader, follower = pty.openpty()
+    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack('HHHH', 40, 120, 0, 0))  # 120 columns
+    process = subprocess.Popen([sys.executable, os.path.join(ROOT, 'main.py'), *tiny,
+                                f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], cwd=tmp_path,
+                               stdout=follower, stderr=follower,
+                               env={**os.environ, 'SDL_VIDEODRIVER': 'dummy'})
+    os.close(follower)
+    output = b''
+    while True:
+        try:
+            chunk = os.read(leader, 4096)
+        except OSError:          # the run ended and closed its end
+            break
+        if not chunk:
+            break
+        output += chunk
+    assert process.wait(timeout=120) == 0
+    text = output.decode(errors='replace')
+    assert '%|' in text and 'step/s' in text          # tqdm's bar
+    assert 'steps ' in text and 'Summary:' in text     # the lines, as without a terminal
