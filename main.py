@@ -925,7 +925,8 @@ def greedy_actions(policy_network, observations, device):
     return policy_network.greedy(states).cpu().numpy()
 
 
-def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu', pass_mark=None):
+def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu', pass_mark=None,
+                    progress=None):
     """Greedy returns of n_episodes episodes, on seeds first_seed, first_seed + 1, ...
 
     The envs are the unmodified env (its 200-step limit and reward), stepped side by side.
@@ -933,6 +934,7 @@ def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'
     reward of MountainCar-v0 is -1, so a return so far is at least the final one, and once
     their mean is below pass_mark no remaining step can lift it back. An untrained policy's
     evaluation then ends after 111 steps instead of 200, with the same pass or fail.
+    progress, a Progress, if given, counts the steps of the longest episode.
     """
     envs = [make_env(env_id, policy_network.frames) for _ in range(n_episodes)]
     observations = np.stack([env.reset(seed=first_seed + i)[0] for i, env in enumerate(envs)])
@@ -952,6 +954,8 @@ def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'
             else:
                 still_running.append(i)
         running = still_running
+        if progress is not None:
+            progress.update(progress.done + 1)
     for env in envs:
         env.close()
     # complete=False: given up, and 'mean' is an upper bound of what the full evaluation scores
@@ -1244,7 +1248,10 @@ def load_trained_policy(config, device):
 
 def evaluate_and_film(policy, config, device, summary):
     """The final evaluation on the test seeds, its verdict, the video, and the summary."""
-    result = evaluate_policy(policy, config['ENV_ID'], config['EVAL_EPISODES'], config['TEST_SEED'], device)
+    # a bar over the episodes' steps on a terminal: 100 episodes of a CNN render 20,000 frames
+    with Progress(gym.spec(config['ENV_ID']).max_episode_steps, 0, quiet=False) as progress:
+        result = evaluate_policy(policy, config['ENV_ID'], config['EVAL_EPISODES'],
+                                 config['TEST_SEED'], device, progress=progress)
     summary['evaluation'] = result
     threshold = reward_threshold(config['ENV_ID'])
     verdict = ("meets" if result['mean'] >= threshold else "does NOT meet")
