@@ -549,7 +549,7 @@ class REINFORCE:
                 evaluating = self.env_steps >= next_eval or out_of_budget
                 result = self.validate(pass_mark=pass_mark) if evaluating else None
                 if log is not None and episodes:
-                    log.add(self.log_row(episodes, stats, seconds, result))
+                    log.add_update(self, episodes, stats, seconds, result)
                 self.progress.update(self.env_steps, **({} if result is None else {
                     'eval': f"{result['mean']:.1f}", 'success': f"{result['success']:.0%}"}))
                 if not evaluating:
@@ -614,19 +614,6 @@ class REINFORCE:
         self.progress.print(f"{verdict}: evaluation {result['mean']:.1f} reached STOP_RETURN "
                             f"({stop:g}); on {self.config['CONFIRM_EPISODES']} fresh seeds {found}")
         return confirmation['mean'] >= stop
-
-    def log_row(self, episodes, stats, seconds, result):
-        """The training log's row for this update (TrainingLog.COLUMNS)."""
-        row = {'env_steps': self.env_steps, 'episodes': self.episode, 'updates': self.updates,
-               'seconds': round(seconds, 3),
-               'return': np.mean([e.rewards.sum() for e in episodes]),
-               'length': np.mean([len(e.rewards) for e in episodes]),
-               'success': np.mean([e.terminated for e in episodes]),
-               **{k: stats[k] for k in ('entropy', 'value_loss', 'explained_variance', 'lag')}}
-        if result is not None:
-            row.update(eval_mean=result['mean'], eval_std=result['std'],
-                       eval_success=result['success'], eval_complete=result['complete'])
-        return row
 
     # --- collecting episodes -----------------------------------------------------------------
 
@@ -901,12 +888,19 @@ def explained_variance(returns, baseline, has_baseline=True):
     return float(1 - (returns - baseline).var() / returns.var())
 
 
+def episode_means(episodes):
+    """The mean return and length of finished episodes, and the share that reached the goal."""
+    if not episodes:
+        return float('nan'), float('nan'), float('nan')
+    return (float(np.mean([e.rewards.sum() for e in episodes])),
+            float(np.mean([len(e.rewards) for e in episodes])),
+            float(np.mean([e.terminated for e in episodes])))
+
+
 def progress_line(record, episodes, steps_per_second, stats):
-    lengths = [len(e.rewards) for e in episodes] or [float('nan')]
-    returns = [float(e.rewards.sum()) for e in episodes] or [float('nan')]
-    success = np.mean([e.terminated for e in episodes]) if episodes else float('nan')
+    mean_return, length, success = episode_means(episodes)
     return (f"steps {record['env_steps']:>10,} | episodes {record['episode']:>6,} | "
-            f"return {np.mean(returns):8.1f} | length {np.mean(lengths):7.0f} | "
+            f"return {mean_return:8.1f} | length {length:7.0f} | "
             f"success {success:4.0%} | entropy {stats['entropy']:4.2f} | lag {stats['lag']:4.1f} | "
             f"{steps_per_second:7,.0f} steps/s | {record['seconds']:6.1f} s | "
             + (f"eval {record['mean']:7.1f} +- {record['std']:5.1f} ({record['success']:4.0%})"
@@ -973,8 +967,6 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
 
     The article's VideoRecorder is gone from Gymnasium 1.x; we render rgb_array frames.
     """
-    # rgb_array frames need no window: SDL's dummy video driver stops pygame looking for a display
-    os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')
     env = make_env(env_id, policy_network.frames, render_mode='rgb_array')
     observation, _ = env.reset(seed=seed)
     policy_network.start(1)
@@ -1539,10 +1531,13 @@ def make_env(env_id, frames=False, **kwargs):
     penalty on the action as given. frames=True: the observations are the env's rendered
     frames (POLICY='cnn'), see FrameObservation."""
     if frames:
-        os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')    # rgb_array frames need no window
-        env = gym.make(env_id, **{**kwargs, 'render_mode': 'rgb_array'})
-        return gym.wrappers.FrameStackObservation(FrameObservation(env), FRAME_STACK)
+        kwargs['render_mode'] = 'rgb_array'
+    if kwargs.get('render_mode') == 'rgb_array':
+        # rgb_array frames need no window: SDL's dummy driver stops pygame looking for a display
+        os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')
     env = gym.make(env_id, **kwargs)
+    if frames:
+        return gym.wrappers.FrameStackObservation(FrameObservation(env), FRAME_STACK)
     if isinstance(env.action_space, gym.spaces.Box):
         env = gym.wrappers.ClipAction(env)
     return env
@@ -1649,6 +1644,19 @@ class TrainingLog:
         self.file = open(path, 'a', newline='', encoding='utf-8')
         self.writer = csv.DictWriter(self.file, self.COLUMNS)
         self.drawn_at = 0.0
+
+    def add_update(self, trainer, episodes, stats, seconds, result):
+        """The row of the update the trainer has just made on episodes (result: the evaluation
+        that followed it, or None)."""
+        mean_return, length, success = episode_means(episodes)
+        row = {'env_steps': trainer.env_steps, 'episodes': trainer.episode, 'updates': trainer.updates,
+               'seconds': round(seconds, 3), 'return': mean_return, 'length': length,
+               'success': success,
+               **{k: stats[k] for k in ('entropy', 'value_loss', 'explained_variance', 'lag')}}
+        if result is not None:
+            row.update(eval_mean=result['mean'], eval_std=result['std'],
+                       eval_success=result['success'], eval_complete=result['complete'])
+        self.add(row)
 
     def add(self, row):
         row = {**{c: '' for c in self.COLUMNS}, **row, 'seconds': self.seconds_before + row['seconds']}

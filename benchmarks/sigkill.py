@@ -34,6 +34,16 @@ def start(folder, resume):
                             env={**os.environ, 'PYTHONUNBUFFERED': '1', 'SDL_VIDEODRIVER': 'dummy'})
 
 
+def start_training(folder, resume):
+    """A started run, once it is training (it prints its first line), or None if it ended first."""
+    process = start(folder, resume)
+    for line in process.stdout:
+        if line.startswith('steps '):
+            return process
+    process.wait()
+    return None
+
+
 def temporaries(folder):
     return sorted(os.path.basename(p) for p in glob.glob(os.path.join(folder, 'model', '.*.tmp*')))
 
@@ -44,12 +54,9 @@ def main_(kills):
     with tempfile.TemporaryDirectory() as folder:
         left_before = []
         for k in range(kills):
-            process = start(folder, resume=k > 0)
-            for line in process.stdout:             # the run is training once it prints a line
-                if line.startswith('steps '):
-                    break
-            else:
-                failures.append(f"kill {k}: the run ended before training ({process.wait()})")
+            process = start_training(folder, resume=k > 0)
+            if process is None:
+                failures.append(f"kill {k}: the run ended before training")
                 continue
             # the previous round's temporary files are gone now that this run has started
             removed += sum(name not in temporaries(folder) for name in left_before)
@@ -71,14 +78,12 @@ def main_(kills):
                 status = f"FAILED: {type(e).__name__}: {e}"
                 failures.append(f"kill {k}: {status}")
             print(f"kill {k + 1:2d}: {status}; temporaries left: {left_before or 'none'}", flush=True)
-        process = start(folder, resume=True)          # one more start cleans the last kill's
-        for line in process.stdout:
-            if line.startswith('steps '):
-                break
+        process = start_training(folder, resume=True)   # one more start cleans the last kill's
         removed += sum(name not in temporaries(folder) for name in left_before)
-        process.send_signal(signal.SIGTERM)
-        process.wait()
-        process.stdout.close()
+        if process is not None:
+            process.send_signal(signal.SIGTERM)
+            process.wait()
+            process.stdout.close()
     print(f"\n{kills} kills: the model loaded after {kills - len(failures)}; {mid_write} kills left a "
           f"temporary file (killed mid-write), {removed} of them removed by the next start")
     for failure in failures:
