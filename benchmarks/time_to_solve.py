@@ -2,7 +2,7 @@
 
     python benchmarks/time_to_solve.py [SEEDS=0,1,2,3,4] [NAME=value ...]
 
-For each seed it runs main.py's default configuration (no video, model under /tmp) and
+For each seed it runs main.py's default configuration (no video; its model, log and curve under /tmp) and
 reports the env steps and wall time until a periodic evaluation first met the env's
 threshold (-110), the steps and time when the run stopped, and the greedy mean return of
 the saved model over 1,000 starts from seeds that neither training nor any evaluation used.
@@ -27,8 +27,10 @@ HELDOUT_EPISODES = 1000
 
 def solve_one(seed, extra):
     folder = tempfile.mkdtemp(prefix=f'time_to_solve_{seed}_')
-    config = main.parse_flags([f'SEED={seed}', 'SAVE_VIDEO=False',
-                               f'MODEL_PATH={folder}/model.pth', *extra])
+    # every file of the run in its own folder: a user's model, log and curve stay as they are
+    config = main.parse_flags([f'SEED={seed}', 'SAVE_VIDEO=False', f'MODEL_PATH={folder}/model.pth',
+                               f'LOG_PATH={folder}/training_log.csv',
+                               f'CURVE_PATH={folder}/learning_curve.png', *extra])
     summary = main.run(config)
     threshold = main.reward_threshold(config['ENV_ID'])
     first = next((r for r in summary['history'] if r['mean'] >= threshold), None)

@@ -4,7 +4,7 @@
 
 The collector is timed three ways, in alternating rounds in one process (so that the machine's
 drift hits all three alike), and the differences give each part's cost:
-  full                 REINFORCE.collect_episodes as main.py runs it (32 envs, default flags)
+  full                 REINFORCE.collect_episodes as main.py runs it (default flags)
   no forward pass      the same with uniformly random actions instead of the policy's
   no forward, no record  and with nothing recorded
 The update is timed on a batch of 32 episodes of 5,000 steps, with 1 and 2 torch threads.
@@ -34,9 +34,8 @@ class NothingRecorded(main.EpisodeRecorder):
 
 
 class RandomActionsNothingRecorded(RandomActions):
-    def start_envs(self):
-        super().start_envs()
-        self.recorders = [NothingRecorded(self.updates) for _ in self.envs]
+    def new_recorder(self):
+        return NothingRecorded(self.updates, self.envs[0].observation_space, self.continuous)
 
 
 def collector_costs(rounds, steps, flags):
@@ -53,9 +52,6 @@ def collector_costs(rounds, steps, flags):
             start = time.perf_counter()
             trainer.collect_episodes(10 ** 9, max_env_steps=trainer.env_steps + steps)
             times[name].append((time.perf_counter() - start) / steps * 1e6)
-            if isinstance(trainer, RandomActionsNothingRecorded):
-                # collect_episodes gives an env whose episode ended a real recorder
-                trainer.recorders = [NothingRecorded(trainer.updates) for _ in trainer.envs]
     return {name: statistics.median(t) for name, t in times.items()}
 
 

@@ -1,0 +1,40 @@
+"""The benchmarks import main.py's internals, so a change there can break them unseen: each of
+the two that the README's speed figures come from runs here on a tiny budget."""
+import os
+import re
+import subprocess
+import sys
+
+from conftest import ROOT, TINY
+
+
+def run_benchmark(name, args, cwd):
+    env = {**os.environ, 'SDL_VIDEODRIVER': 'dummy'}
+    return subprocess.run([sys.executable, os.path.join(ROOT, 'benchmarks', name), *args],
+                          cwd=cwd, capture_output=True, text=True, env=env, timeout=600)
+
+
+def test_time_to_solve_runs_and_writes_nothing_where_it_is_run(tmp_path):
+    out = run_benchmark('time_to_solve.py', ['SEEDS=0', *TINY, 'TRAINING_EPISODES=100000',
+                                             'MAX_ENV_STEPS=4000'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    # the row of seed 0: never at -110 within 4,000 steps, stopped at the budget
+    row = re.search(r'^0 \| never \| - \| ([\d,]+) \| [\d.]+ \| (-[\d.]+) \| ([\d.]+)%$',
+                    out.stdout, re.MULTILINE)
+    assert row, out.stdout
+    assert int(row[1].replace(',', '')) >= 4000
+    assert -200 <= float(row[2]) < -110
+    assert re.search(r'raw env, random actions: median [\d,]+ steps/s', out.stdout)
+    # the run's model, log and curve went to its own temporary folder
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_where_time_goes_runs(tmp_path):
+    out = run_benchmark('where_time_goes.py', ['--rounds', '1', '--steps', '800'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    parts = dict(re.findall(r'^  (full|no forward pass|no forward, no record) +([\d.]+)$',
+                            out.stdout, re.MULTILINE))
+    assert len(parts) == 3 and all(float(v) > 0 for v in parts.values()), out.stdout
+    assert len(re.findall(r'^update, us per batch step, THREADS=\d: +[\d.]+$', out.stdout,
+                          re.MULTILINE)) == 2
+    assert list(tmp_path.iterdir()) == []
