@@ -20,6 +20,7 @@ VARIANTS = {
     'none': {},                                    # the run as it is: the table's baseline
     'lr0.3': {'lr_factor': 0.3},                   # both learning rates x 0.3
     'lr2': {'lr_factor': 2.0},                     # both learning rates x 2
+    'lr4': {'lr_factor': 4.0},
     'average0.1': {'POLICY_AVERAGE': 0.1},         # a slower average of the weights
     'average0.03': {'POLICY_AVERAGE': 0.03},
     'batch16': {'EPISODES_PER_UPDATE': 16, 'UPDATE_STEPS': 2048},   # updates on twice the steps
