@@ -5,13 +5,15 @@
 Every row is main.py's default configuration with the flags shown, on the same budget
 (MAX_ENV_STEPS=6M, MAX_TRAIN_SECONDS=300, unless overridden). It reports the env steps until
 a periodic evaluation first met -110, where the run stopped, and the greedy mean return of
-the final model over 1,000 held-out starts (see time_to_solve.py).
+the final model over 1,000 held-out starts (see time_to_solve.py), and the raw env's step rate
+measured before each row and after the last.
 """
 import os
+import statistics
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from time_to_solve import int_list_arg, solve_one  # noqa: E402
+from time_to_solve import int_list_arg, raw_steps_per_second, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
 # The defaults of issue 7, before the Optuna study replaced the nine flags it tunes
@@ -52,16 +54,20 @@ def main_benchmark(argv):
     # ROWS=0,3,...: some of the variants, by their place in VARIANTS
     chosen, argv = int_list_arg(argv, 'ROWS', range(len(VARIANTS)))
     seeds, extra = int_list_arg(argv, 'SEEDS', [0])
-    rows = []
+    rows, raw_rates = [], []
     for name, flags in (VARIANTS[i] for i in chosen):
         for seed in seeds:
+            raw_rates.append(raw_steps_per_second())
             rows.append((name, flags, solve_one(seed, [*BUDGET, *flags, *extra])))
+    raw_rates.append(raw_steps_per_second())
     print("\n| change | flags | seed | steps to first eval >= -110 | steps at stop | seconds | held-out mean (1000 starts) | success |")
     print("|---|---|---|---|---|---|---|---|")
     for name, flags, r in rows:
         first = f"{r['first_steps'] / 1e6:.2f}M" if r['first_steps'] else 'never'
         print(f"| {name} | {' '.join(flags) or '-'} | {r['seed']} | {first} | {r['steps'] / 1e6:.2f}M | "
               f"{r['seconds']:.0f} | {r['heldout_mean']:.1f} | {r['heldout_success']:.0%} |")
+    print(f"raw env, random actions: median {statistics.median(raw_rates):,.0f} steps/s (range "
+          f"{min(raw_rates):,.0f} .. {max(raw_rates):,.0f}, one run before each row and one after)")
 
 
 if __name__ == '__main__':
