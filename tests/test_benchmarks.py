@@ -1,5 +1,5 @@
-"""The benchmarks import main.py's internals, so a change there can break them unseen: each of
-the two that the README's speed figures come from runs here on a tiny budget."""
+"""The benchmarks import main.py's internals, so a change there can break them unseen: the ones
+that the README's tables of time, steps and ablations come from run here on a tiny budget."""
 import os
 import re
 import subprocess
@@ -37,4 +37,14 @@ def test_where_time_goes_runs(tmp_path):
     assert len(parts) == 3 and all(float(v) > 0 for v in parts.values()), out.stdout
     assert len(re.findall(r'^update, us per batch step, THREADS=\d: +[\d.]+$', out.stdout,
                           re.MULTILINE)) == 2
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_ablations_runs_a_row_and_measures_the_raw_env(tmp_path):
+    out = run_benchmark('ablations.py', ['ROWS=4', *TINY, 'TRAINING_EPISODES=100000',
+                                         'MAX_ENV_STEPS=4000'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert re.search(r'^\| no entropy bonus \| ENTROPY_COEF=0 \| 0 \| never \| 0\.00M \| \d+ \| '
+                     r'-[\d.]+ \| \d+% \|$', out.stdout, re.MULTILINE), out.stdout
+    assert re.search(r'raw env, random actions: median [\d,]+ steps/s', out.stdout)
     assert list(tmp_path.iterdir()) == []
