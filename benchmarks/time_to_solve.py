@@ -2,9 +2,9 @@
 
     python benchmarks/time_to_solve.py [SEEDS=0,1,2,3,4] [NAME=value ...]
 
-For each seed it runs main.py's default configuration (no video; its model, log and curve under /tmp) and
-reports the env steps and wall time until a periodic evaluation first met the env's
-threshold (-110), the steps and time when the run stopped, and the greedy mean return of
+For each seed it runs main.py's default configuration (no video; its model, log and curve
+under /tmp) and reports the env steps and wall time until a periodic evaluation first met the
+env's threshold (-110), the steps and time when the run stopped, and the greedy mean return of
 the saved model over 1,000 starts from seeds that neither training nor any evaluation used.
 Extra NAME=value arguments are passed to main.py, so the same script measures any variant.
 

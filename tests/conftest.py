@@ -13,10 +13,11 @@ TINY = ['TRAIN_TIME_LIMIT=300', 'NUM_ENVS=4', 'EPISODES_PER_UPDATE=4', 'TRAINING
         'EVAL_EPISODES=3', 'CONFIRM_EPISODES=5', 'EVAL_INTERVAL=2000', 'STOP_RETURN=None']
 
 
-def run_main(args, cwd):
-    """Runs `python main.py args...` in cwd; returns the CompletedProcess."""
+def run_main(args, cwd, script='main.py'):
+    """Runs `python main.py args...` (or another script of the repo) in cwd; returns the
+    CompletedProcess."""
     env = {**os.environ, 'SDL_VIDEODRIVER': 'dummy', 'PYTHONUNBUFFERED': '1'}
-    return subprocess.run([sys.executable, os.path.join(ROOT, 'main.py'), *args], cwd=cwd,
+    return subprocess.run([sys.executable, os.path.join(ROOT, script), *args], cwd=cwd,
                           capture_output=True, text=True, env=env, timeout=600)
 
 

@@ -1,17 +1,12 @@
 """The benchmarks import main.py's internals, so a change there can break them unseen: the ones
 that the README's tables of time, steps and ablations come from run here on a tiny budget."""
-import os
 import re
-import subprocess
-import sys
 
-from conftest import ROOT, TINY
+from conftest import TINY, run_main
 
 
 def run_benchmark(name, args, cwd):
-    env = {**os.environ, 'SDL_VIDEODRIVER': 'dummy'}
-    return subprocess.run([sys.executable, os.path.join(ROOT, 'benchmarks', name), *args],
-                          cwd=cwd, capture_output=True, text=True, env=env, timeout=600)
+    return run_main(args, cwd, script=f'benchmarks/{name}')
 
 
 def test_time_to_solve_runs_and_writes_nothing_where_it_is_run(tmp_path):
