@@ -360,7 +360,11 @@ class RNNPolicyNetwork(Policy):
 
     def step(self, x):
         """pi(.|s_1..s_t) for one step of every env, carrying the memory forward."""
-        logits, self.memory = self.logits(x.unsqueeze(0), self.memory)
+        # On the CPU, PyTorch hands an LSTM call to oneDNN, whose set-up (~100 us a call) pays
+        # for itself over the update's episodes of thousands of steps, but made a call for one
+        # step three times slower than PyTorch's own loop (README: the LSTM).
+        with onednn(enabled=False):
+            logits, self.memory = self.logits(x.unsqueeze(0), self.memory)
         return Categorical(logits=logits.squeeze(0), validate_args=False)
 
     def sample(self, x, rng):
@@ -1838,6 +1842,17 @@ def torch_threads(n):
         yield
     finally:
         torch.set_num_threads(1)
+
+
+@contextlib.contextmanager
+def onednn(enabled):
+    """Lets PyTorch's CPU operations use oneDNN (formerly MKL-DNN) inside the block, or not."""
+    before = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = enabled
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.enabled = before
 
 
 def check_writable(flag, path):
