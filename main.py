@@ -128,10 +128,12 @@ FLAGS = [name for name in globals() if name.isupper()]
 # score ~94, so stop at 93 (threshold 90). POLICY='cnn': every step renders a frame (~3 ms), so
 # it trains for 20 minutes and evaluates on fewer episodes; at the MLP's learning rates it
 # collapsed onto one action within minutes (README: the CNN). POLICY='lstm': the same collapse;
-# these did best in 20 minutes (README: the LSTM).
+# with these (smaller steps, a bigger entropy bonus, twice the episodes an update) it solved the
+# task with the velocity hidden within 20 minutes on 4 seeds of 5 (README: the LSTM).
 VARIANT_DEFAULTS = {
     ('ENV_ID', 'MountainCarContinuous-v0'): {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
-    ('POLICY', 'lstm'): {'MAX_TRAIN_SECONDS': 1200.0, 'LEARNING_RATE': 6e-4, 'ENTROPY_COEF': 0.02},
+    ('POLICY', 'lstm'): {'MAX_TRAIN_SECONDS': 1200.0, 'LEARNING_RATE': 6e-4, 'ENTROPY_COEF': 0.02,
+                         'EPISODES_PER_UPDATE': 16, 'UPDATE_STEPS': 4096},
     ('POLICY', 'cnn'): {'MAX_TRAIN_SECONDS': 1200.0, 'EVAL_EPISODES': 20,
                         'LEARNING_RATE': 2.5e-4, 'VALUE_LEARNING_RATE': 2.5e-4},
 }

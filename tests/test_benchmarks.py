@@ -43,3 +43,15 @@ def test_ablations_runs_a_row_and_measures_the_raw_env(tmp_path):
                      r'-[\d.]+ \| \d+% \|$', out.stdout, re.MULTILINE), out.stdout
     assert re.search(r'raw env, random actions: median [\d,]+ steps/s', out.stdout)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_lstm_onednn_runs(tmp_path):
+    out = run_benchmark('lstm_onednn.py', ['--rounds', '1', '--steps', '400'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    collection = re.search(r'collection, 4 envs .*: oneDNN off \(main.py\) +([\d.]+), on +([\d.]+): '
+                           r'x[\d.]+$', out.stdout, re.MULTILINE)
+    update = re.search(r'update, 4 episodes of 5,000 steps: oneDNN on \(main.py\) +([\d.]+), '
+                       r'off +([\d.]+): x[\d.]+$', out.stdout, re.MULTILINE)
+    assert collection and update, out.stdout
+    assert all(float(x) > 0 for x in (*collection.groups(), *update.groups()))
+    assert list(tmp_path.iterdir()) == []

@@ -122,6 +122,20 @@ def test_the_lstm_memory_carries_across_steps_and_is_forgotten_between_episodes(
         assert not torch.allclose(third[1], second[1])
 
 
+def test_the_lstm_steps_without_onednn_and_leaves_the_setting_as_it_was(monkeypatch):
+    policy = lstm()
+    seen = []
+    logits = main.RNNPolicyNetwork.logits
+    monkeypatch.setattr(main.RNNPolicyNetwork, 'logits', lambda self, *a: (
+        seen.append(torch.backends.mkldnn.enabled), logits(self, *a))[1])
+    before = torch.backends.mkldnn.enabled
+    with torch.no_grad():
+        policy.start(2)
+        policy.step(torch.zeros(2, 2))
+        policy.distribution(torch.zeros(5, 2), [2, 3])    # the update: oneDNN as it was
+    assert seen == [False, before, before] and torch.backends.mkldnn.enabled == before
+
+
 def test_the_update_sees_each_episode_as_the_collection_did():
     policy = lstm()
     rng = np.random.default_rng(0)
@@ -213,6 +227,8 @@ def test_cnn_defaults_and_refusals():
     assert main.parse_flags(['POLICY=cnn', 'MAX_TRAIN_SECONDS=60'])['MAX_TRAIN_SECONDS'] == 60.0
     assert main.parse_flags(['POLICY=lstm'])['LEARNING_RATE'] == 6e-4
     assert main.parse_flags(['POLICY=lstm', 'LEARNING_RATE=1e-3'])['LEARNING_RATE'] == 1e-3
+    assert main.parse_flags(['POLICY=lstm'])['EPISODES_PER_UPDATE'] == 16
+    assert main.parse_flags(['POLICY=lstm', 'EPISODES_PER_UPDATE=4'])['EPISODES_PER_UPDATE'] == 4
     assert main.parse_flags([])['LEARNING_RATE'] == main.LEARNING_RATE
     with pytest.raises(main.UsageError, match='HIDE_VELOCITY=True'):
         main.parse_flags(['POLICY=cnn', 'HIDE_VELOCITY=True'])
