@@ -1122,7 +1122,10 @@ class Optimizer:
         with self.progress:
             while True:
                 rerun_lost_trials(study, config['HEARTBEAT_SECONDS'])
-                if len(counted_trials(study)) >= n_trials:
+                # A queued trial (a lost one queued again) counts toward the budget, so the
+                # study is full only once no trial is left waiting to run.
+                waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+                if len(counted_trials(study)) >= n_trials and not waiting:
                     break
                 study.optimize(self.objective, n_trials=1, catch=(TrainingDiverged, StudyFull),
                                callbacks=[lambda study, trial: self.print_trial(study, trial, n_trials)])

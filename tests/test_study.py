@@ -132,6 +132,24 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_its_trial_runs_again(tiny, 
     assert not [f for f in os.listdir(tmp_path) if '.tmp' in f]
 
 
+def test_a_lost_last_trial_queued_again_runs_before_the_study_ends(tiny, tmp_path):
+    # Trial 0 finished, trial 1 lost (RUNNING, its worker gone) in a study of 2: the rerun that
+    # is queued for it counts toward the budget, which must not end the study before it runs.
+    args = study_args(tiny, tmp_path, 'FINETUNE_TRIALS=1')
+    assert run_main(args, tmp_path).returncode == 0
+    study = load_study(tmp_path / 'study.log')
+    lost = study.ask()
+    main.Optimizer(main.parse_flags([]), 'cpu').suggest_flags(lost)
+    time.sleep(1.5)                               # silent for longer than HEARTBEAT_SECONDS
+    result = run_main([*args, 'FINETUNE_TRIALS=2', 'HEARTBEAT_SECONDS=1'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert f"Trial {lost.number} was lost" in result.stdout
+    study = load_study(tmp_path / 'study.log')
+    [rerun] = [t for t in study.trials if t.user_attrs.get('rerun_of') == lost.number]
+    assert rerun.state.name == 'COMPLETE' and rerun.params == study.trials[lost.number].params
+    assert states(study) == ['COMPLETE', 'COMPLETE']
+
+
 def test_a_diverging_trial_fails_and_the_study_goes_on(tiny, tmp_path, monkeypatch, capsys):
     config = main.parse_flags(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=3'))
     poisoned = {'trial': None}
