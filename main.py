@@ -93,6 +93,7 @@ BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of
 NUM_ENVS = 4                  # environments stepped side by side, one batched forward pass
 EPISODES_PER_UPDATE = 8       # update once this many episodes have finished (the article: 1) ...
 UPDATE_STEPS = 1024           # ... or once the finished ones hold this many steps; None: no cap
+MAX_LAG = None                # learn only from steps sampled <= this many updates ago; None: all
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
 VALUE_LEARNING_RATE = 1.15e-3  # Adam learning rate of the value network
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
@@ -145,7 +146,7 @@ VALIDATION_SEEDS = 1_000_000
 
 # Flags whose default is None, with the type of the value they take otherwise
 OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': float,
-                  'UPDATE_STEPS': int, 'LOG_PATH': str, 'CURVE_PATH': str}
+                  'UPDATE_STEPS': int, 'MAX_LAG': int, 'LOG_PATH': str, 'CURVE_PATH': str}
 RENDER_MODES = (None, 'human')
 POLICIES = ('mlp', 'lstm', 'cnn')
 DEVICES = ('auto', 'cpu', 'cuda', 'mps')
@@ -450,7 +451,7 @@ class Episode:
     rewards: np.ndarray       # (T,) float32
     terminated: bool          # True: reached the goal; False: cut off by the time limit
     final_observation: np.ndarray  # s_T, the observation after the last step
-    first_update: int         # policy updates made before its first step (its lag is counted from it)
+    sampled_by: np.ndarray    # (T,) int32: the updates made before step t, i.e. the policy that chose a_t
 
 
 def reinforce_loss(policy_network, observations, actions, advantages, entropy_coef, lengths=None):
@@ -631,7 +632,7 @@ class REINFORCE:
         self.policy_network.start(len(self.envs))
 
     def new_recorder(self):
-        return EpisodeRecorder(self.updates, self.envs[0].observation_space, self.continuous)
+        return EpisodeRecorder(self.envs[0].observation_space, self.continuous)
 
     @torch.inference_mode()   # no autograd bookkeeping: cheaper than no_grad on a batch of a few
     def sample_actions(self, observations):
@@ -659,7 +660,7 @@ class REINFORCE:
             actions = self.sample_actions(self.observations).tolist()  # plain ints step faster
             for i, (env, action, recorder) in enumerate(zip(self.envs, actions, self.recorders)):
                 next_observation, reward, terminated, truncated, _ = env.step(action)
-                recorder.add(self.observations[i], action, reward)
+                recorder.add(self.observations[i], action, reward, self.updates)
                 # The article ended episodes on `terminated` only; `truncated` ends them too.
                 if terminated or truncated:
                     finished.append(recorder.finish(terminated, next_observation))
@@ -696,6 +697,8 @@ class REINFORCE:
             # off uniform that way and never reached the goal again). The entropy bonus alone
             # pulls pi back toward uniform, whose random walk does reach the goal.
             advantages = torch.zeros_like(advantages)
+        if self.config['MAX_LAG'] is not None:
+            advantages = advantages * self.recent_steps(episodes).to(self.device)
         # The article kept the autograd graph of every step of an episode alive until its end.
         # We recompute log pi(a_t|s_t) here in chunks: memory no longer grows with episode length,
         # and the gradients add up to those of the whole batch.
@@ -716,10 +719,19 @@ class REINFORCE:
             self.value_optimizer.step()
             self.check_finite('value weights', self.value_network)
         # The lag: how many updates older than this one the policy was that began each episode.
-        lag = np.mean([self.updates - e.first_update for e in episodes])
+        lag = np.mean([self.updates - e.sampled_by[0] for e in episodes])
         self.updates += 1
         return {'entropy': entropy, 'lag': lag, 'value_loss': value_loss,
                 'explained_variance': explained_variance(returns, baseline, self.config['BASELINE'])}
+
+    def recent_steps(self, episodes):
+        """1 for each step that a policy at most MAX_LAG updates older than this one sampled, 0
+        for older steps, which then add nothing to the gradient. REINFORCE's estimate assumes that
+        pi itself chose every a_t, but an episode goes on through many updates (early ones last
+        thousands of steps): with 16 envs its first steps were 16 updates old, and their stale
+        choices, reinforced again and again, drove pi onto one action (README: MAX_LAG)."""
+        lag = self.updates - torch.from_numpy(np.concatenate([e.sampled_by for e in episodes]))
+        return (lag <= self.config['MAX_LAG']).float()
 
     @torch.no_grad()
     def final_values(self, episodes):
@@ -837,21 +849,22 @@ class EpisodeRecorder:
     pixels; no Python object per step), so that an episode of tens of thousands of steps costs
     kilobytes, not megabytes."""
 
-    def __init__(self, first_update, observation_space, continuous=False):
-        self.first_update = first_update
+    def __init__(self, observation_space, continuous=False):
         self.observation_space = observation_space
         self.continuous = continuous
         # a state is float32 features; a stack of frames (POLICY='cnn'), uint8 pixels
         self.observations = array.array('B' if observation_space.dtype == np.uint8 else 'f')
         self.actions = array.array('f' if continuous else 'q')
         self.rewards = array.array('f')
+        self.sampled_by = array.array('i')
         # a discrete action is one int; a continuous one, a list of floats
         self.add_action = self.actions.extend if continuous else self.actions.append
 
-    def add(self, observation, action, reward):
+    def add(self, observation, action, reward, policy):
         self.observations.frombytes(observation.tobytes())   # the features or pixels, as they are
         self.add_action(action)
         self.rewards.append(reward)
+        self.sampled_by.append(policy)
 
     def finish(self, terminated, final_observation):
         if self.continuous:
@@ -865,7 +878,7 @@ class EpisodeRecorder:
             rewards=np.frombuffer(self.rewards, dtype=np.float32),
             terminated=terminated,
             final_observation=final_observation,
-            first_update=self.first_update,
+            sampled_by=np.frombuffer(self.sampled_by, dtype=np.int32),
         )
 
 
@@ -1416,6 +1429,8 @@ def check_config(config):
             f"TRAIN_TIME_LIMIT={config['TRAIN_TIME_LIMIT']}: must be at least 1, or None")
     require(config['UPDATE_STEPS'] is None or config['UPDATE_STEPS'] >= 1,
             f"UPDATE_STEPS={config['UPDATE_STEPS']}: must be at least 1, or None")
+    require(config['MAX_LAG'] is None or config['MAX_LAG'] >= 0,
+            f"MAX_LAG={config['MAX_LAG']}: must be at least 0 (0: this policy's steps only), or None")
     require(config['SEED'] >= 0, f"SEED={config['SEED']}: must be >= 0")
     require(config['FINETUNE_SEED'] >= 0, f"FINETUNE_SEED={config['FINETUNE_SEED']}: must be >= 0")
     require(config['HEARTBEAT_SECONDS'] > 0,
@@ -2018,8 +2033,8 @@ def restore_resume_state(trainer, state):
     np.random.set_state(state['numpy'])
     torch.set_rng_state(state['torch'])
     trainer.rng.bit_generator.state = state['actions']
-    if 'envs' not in state:
-        return
+    if 'envs' not in state or 'sampled_by' not in state['episodes'][0]:
+        return         # no envs saved (POLICY='cnn'), or an older main.py's: they start afresh
     for env, saved in zip(trainer.envs, state['envs']):
         restore_env_state(env, saved)
     trainer.recorders = [restore_recorder(saved, trainer) for saved in state['episodes']]
@@ -2059,16 +2074,16 @@ def time_limit(env):
     return None
 
 
+RECORDED = ('observations', 'actions', 'rewards', 'sampled_by')
+
+
 def recorder_state(recorder):
-    return {'first_update': recorder.first_update,
-            **{name: torch.from_numpy(np.array(getattr(recorder, name)))
-               for name in ('observations', 'actions', 'rewards')}}
+    return {name: torch.from_numpy(np.array(getattr(recorder, name))) for name in RECORDED}
 
 
 def restore_recorder(saved, trainer):
     recorder = trainer.new_recorder()
-    recorder.first_update = saved['first_update']
-    for name in ('observations', 'actions', 'rewards'):
+    for name in RECORDED:
         getattr(recorder, name).frombytes(saved[name].numpy().tobytes())
     return recorder
 

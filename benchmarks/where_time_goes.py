@@ -29,13 +29,13 @@ class RandomActions(main.REINFORCE):
 
 
 class NothingRecorded(main.EpisodeRecorder):
-    def add(self, observation, action, reward):
+    def add(self, observation, action, reward, policy):
         pass
 
 
 class RandomActionsNothingRecorded(RandomActions):
     def new_recorder(self):
-        return NothingRecorded(self.updates, self.envs[0].observation_space, self.continuous)
+        return NothingRecorded(self.envs[0].observation_space, self.continuous)
 
 
 def collector_costs(rounds, steps, flags):
@@ -60,7 +60,8 @@ def update_cost(threads, repeats=3):
     rng = np.random.default_rng(0)
     episodes = [main.Episode(rng.uniform(-1, 0.5, (5000, 2)).astype(np.float32),
                              rng.integers(0, 3, 5000), -np.ones(5000, np.float32), False,
-                             final_observation=np.zeros(2, np.float32), first_update=0)
+                             final_observation=np.zeros(2, np.float32),
+                             sampled_by=np.zeros(5000, np.int32))
                 for _ in range(32)]
     seconds = []
     with main.torch_threads(threads):      # as REINFORCE.train runs an update

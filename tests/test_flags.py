@@ -45,6 +45,8 @@ def test_values_are_typed_by_the_default():
     ('RENDER_MODE=rgb', 'RENDER_MODE'),
     ('ENV_ID=NoSuchEnv-v9', 'ENV_ID'),
     ('TRAIN_TIME_LIMIT=0', 'TRAIN_TIME_LIMIT'),
+    ('MAX_LAG=-1', 'MAX_LAG=-1: must be at least 0'),
+    ('MAX_LAG=2.5', 'MAX_LAG'),
 ])
 def test_bad_flags_are_refused(arg, words):
     with pytest.raises(main.UsageError, match=None) as error:

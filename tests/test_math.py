@@ -39,7 +39,8 @@ def test_a_cut_episode_returns_end_with_the_final_value():
 def episode(T, terminated, rng):
     return main.Episode(rng.normal(size=(T, 2)).astype(np.float32), rng.integers(0, 3, T),
                         -np.ones(T, dtype=np.float32), terminated,
-                        final_observation=rng.normal(size=2).astype(np.float32), first_update=0)
+                        final_observation=rng.normal(size=2).astype(np.float32),
+                        sampled_by=np.zeros(T, np.int32))
 
 
 @pytest.mark.parametrize('bootstrap', [True, False])
@@ -264,6 +265,34 @@ def test_a_batch_without_a_success_trains_only_the_entropy(tiny, monkeypatch, gu
     assert torch.equal(seen[-1], torch.zeros(120)) == guard
     trainer.update_policy([episode(50, False, rng), episode(70, True, rng)])
     assert seen[-1].abs().sum() > 0          # one success: the advantages are used
+
+
+@pytest.mark.parametrize('max_lag', [None, 2])
+def test_steps_older_than_max_lag_add_nothing_to_the_policy_gradient(tiny, max_lag):
+    """With MAX_LAG=2 at update 5, the actions chosen by the policies of updates 0 to 2 do not
+    change the update (the entropy and the baseline do not depend on them); without, they do."""
+    def updated_weights(stale_actions):
+        torch.manual_seed(0)
+        trainer = main.build_trainer(main.parse_flags([*tiny, f'MAX_LAG={max_lag}']),
+                                     torch.device('cpu'))
+        trainer.updates = 5
+        rng = np.random.default_rng(0)
+        episodes = [episode(T, terminated, rng) for T, terminated in ((60, True), (40, False))]
+        for e in episodes:
+            e.sampled_by = np.repeat(np.arange(6, dtype=np.int32), len(e.rewards) // 6 + 1)[:len(e.rewards)]
+            e.actions[e.sampled_by < 3] = stale_actions
+        trainer.update_policy(episodes)
+        return torch.cat([p.detach().flatten() for p in trainer.policy_network.parameters()])
+    same = torch.allclose(updated_weights(0), updated_weights(2), rtol=0, atol=1e-7)
+    assert same == (max_lag is not None)
+
+
+def test_max_lag_keeps_the_steps_of_the_last_policies(tiny):
+    trainer = main.build_trainer(main.parse_flags([*tiny, 'MAX_LAG=1']), torch.device('cpu'))
+    trainer.updates = 7
+    e = episode(5, True, np.random.default_rng(0))
+    e.sampled_by = np.array([4, 5, 6, 6, 7], dtype=np.int32)
+    assert trainer.recent_steps([e]).tolist() == [0.0, 0.0, 1.0, 1.0, 1.0]
 
 
 @pytest.mark.parametrize('w', [0.25, 1.0])

@@ -70,6 +70,16 @@ def test_an_update_waits_for_its_episodes_or_for_update_steps(tiny):
     assert sum(lengths) >= 500 and sum(lengths[:-len(trainer.envs)]) < 500 and len(lengths) < 100
 
 
+def test_each_step_records_the_policy_that_chose_it(tiny):
+    trainer = main.build_trainer(main.parse_flags(tiny), torch.device('cpu'))
+    assert trainer.collect_episodes(100, max_env_steps=400) == []   # 100 steps of each env
+    trainer.updates = 1                                             # as if pi had been updated
+    begun_before = [e for e in trainer.collect_episodes(4) if e.sampled_by[0] == 0]
+    assert len(begun_before) == 4
+    for e in begun_before:
+        assert e.sampled_by.tolist() == [0] * 100 + [1] * (len(e.rewards) - 100)
+
+
 def test_collector_keeps_the_state_after_the_last_step(tiny):
     trainer = tiny_trainer(tiny)
     episodes = trainer.collect_episodes(3)
@@ -77,7 +87,7 @@ def test_collector_keeps_the_state_after_the_last_step(tiny):
     env = main.gym.make('MountainCar-v0').unwrapped
     env.reset(seed=0)
     for e in episodes:
-        assert e.first_update <= trainer.updates
+        assert e.sampled_by[0] <= trainer.updates
         # s_T is what the env gives for the last action from the last recorded state
         env.state = e.observations[-1].astype(np.float64)
         final_observation, _, terminated, _, _ = env.step(int(e.actions[-1]))
@@ -354,9 +364,9 @@ def interrupted_and_resumed(config, path, at_evaluation):
     return resumed
 
 
-@pytest.mark.parametrize('variant', [[], ['POLICY=lstm', 'HIDE_VELOCITY=True'],
+@pytest.mark.parametrize('variant', [[], ['MAX_LAG=1'], ['POLICY=lstm', 'HIDE_VELOCITY=True'],
                                      ['ENV_ID=MountainCarContinuous-v0', 'EVAL_GIVE_UP=False']],
-                         ids=['mlp', 'lstm', 'gaussian'])
+                         ids=['mlp', 'mlp-max-lag', 'lstm', 'gaussian'])
 def test_a_resumed_run_ends_where_the_uninterrupted_run_ends(tiny, tmp_path, variant):
     path = str(tmp_path / 'm.pth')
     args = [*tiny, *variant, 'TRAINING_EPISODES=40', 'TRAIN_TIME_LIMIT=500', f'MODEL_PATH={path}']
