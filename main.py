@@ -728,8 +728,8 @@ class REINFORCE:
         """1 for each step that a policy at most MAX_LAG updates older than this one sampled, 0
         for older steps, which then add nothing to the gradient. REINFORCE's estimate assumes that
         pi itself chose every a_t, but an episode goes on through many updates (early ones last
-        thousands of steps): with 16 envs its first steps were 16 updates old, and their stale
-        choices, reinforced again and again, drove pi onto one action (README: MAX_LAG)."""
+        thousands of steps): with 16 envs its first steps were 16 updates old, and no seed of five
+        learned; with MAX_LAG=4, four did (README: Bounding the lag)."""
         lag = self.updates - torch.from_numpy(np.concatenate([e.sampled_by for e in episodes]))
         return (lag <= self.config['MAX_LAG']).float()
 
@@ -860,11 +860,11 @@ class EpisodeRecorder:
         # a discrete action is one int; a continuous one, a list of floats
         self.add_action = self.actions.extend if continuous else self.actions.append
 
-    def add(self, observation, action, reward, policy):
+    def add(self, observation, action, reward, sampled_by):
         self.observations.frombytes(observation.tobytes())   # the features or pixels, as they are
         self.add_action(action)
         self.rewards.append(reward)
-        self.sampled_by.append(policy)
+        self.sampled_by.append(sampled_by)
 
     def finish(self, terminated, final_observation):
         if self.continuous:

@@ -29,7 +29,7 @@ class RandomActions(main.REINFORCE):
 
 
 class NothingRecorded(main.EpisodeRecorder):
-    def add(self, observation, action, reward, policy):
+    def add(self, observation, action, reward, sampled_by):
         pass
 
 
