@@ -130,7 +130,7 @@ FLAGS = [name for name in globals() if name.isupper()]
 # it trains for 20 minutes and evaluates on fewer episodes; at the MLP's learning rates it
 # collapsed onto one action within minutes (README: the CNN). POLICY='lstm': the same collapse;
 # with these (smaller steps, a bigger entropy bonus, twice the episodes an update) it solved the
-# task with the velocity hidden within 20 minutes on 4 seeds of 5 (README: the LSTM).
+# task with the velocity hidden within 20 minutes on 4 seeds of 7 (README: the LSTM).
 VARIANT_DEFAULTS = {
     ('ENV_ID', 'MountainCarContinuous-v0'): {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
     ('POLICY', 'lstm'): {'MAX_TRAIN_SECONDS': 1200.0, 'LEARNING_RATE': 6e-4, 'ENTROPY_COEF': 0.02,
