@@ -2,9 +2,11 @@
 
     python benchmarks/where_time_goes.py [--rounds 15] [--steps 16000] [NAME=value ...]
 
-The collector is timed three ways, in alternating rounds in one process (so that the machine's
-drift hits all three alike), and the differences give each part's cost:
+The collector is timed four ways, in alternating rounds in one process (so that the machine's
+drift hits all of them alike), and the differences give each part's cost:
   full                 REINFORCE.collect_episodes as main.py runs it (default flags)
+  full, torch forward  the same with the policy network's own forward pass choosing the actions
+                       (main.py uses NumpyPolicyNetwork for the MLP on the CPU)
   no forward pass      the same with uniformly random actions instead of the policy's
   no forward, no record  and with nothing recorded
 The update is timed on a batch of 32 episodes of 5,000 steps, with 1 and 2 torch threads.
@@ -41,10 +43,13 @@ class RandomActionsNothingRecorded(RandomActions):
 def collector_costs(rounds, steps, flags):
     config = main.parse_flags(['SAVE_MODEL=False', *flags])
     trainers = {}
-    for name, cls in [('full', main.REINFORCE), ('no forward pass', RandomActions),
+    for name, cls in [('full', main.REINFORCE), ('full, torch forward', main.REINFORCE),
+                      ('no forward pass', RandomActions),
                       ('no forward, no record', RandomActionsNothingRecorded)]:
         trainer = main.build_trainer(config, torch.device('cpu'))
         trainer.__class__ = cls
+        if name == 'full, torch forward':
+            trainer.actor = trainer.policy_network
         trainers[name] = trainer
     times = {name: [] for name in trainers}
     for _ in range(rounds):
@@ -86,6 +91,7 @@ def main_benchmark():
     print(f"  => forward pass and sampling {c['full'] - c['no forward pass']:5.2f}, "
           f"recording {c['no forward pass'] - c['no forward, no record']:5.2f}, "
           f"env.step and the loop {c['no forward, no record']:5.2f}")
+    print(f"  => the torch forward pass and sampling {c['full, torch forward'] - c['no forward pass']:5.2f}")
     for threads in (1, 2):
         print(f"update, us per batch step, THREADS={threads}: {update_cost(threads):5.2f}")
 
