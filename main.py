@@ -1704,7 +1704,7 @@ class TrainingLog:
     COLUMNS = ('env_steps', 'episodes', 'updates', 'seconds', 'return', 'length', 'success',
                'entropy', 'value_loss', 'explained_variance', 'lag',
                'eval_mean', 'eval_std', 'eval_success', 'eval_complete')
-    CURVE_SECONDS = 10.0      # drawing takes ~0.1 s: a run that evaluates every second skips some
+    CURVE_SECONDS = 30.0      # a drawing takes ~0.4 s (the first ~1.3 s): at most one every 30 s
 
     def __init__(self, path, curve_path, env_id, resume_at_step=None):
         self.path, self.curve_path, self.env_id = path, curve_path, env_id
