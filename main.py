@@ -493,7 +493,8 @@ class REINFORCE:
                                           lr=config['VALUE_LEARNING_RATE'])
         # What chooses the actions during collection: the policy network, or for the MLP on the
         # CPU the same network's forward pass in numpy, on the same weights (plumbing:
-        # NumpyPolicyNetwork; it makes a training step ~1.5x faster and changes nothing else).
+        # NumpyPolicyNetwork). The same actions, sooner: a default run trains in ~0.73 of the
+        # time (README: Throughput).
         self.actor = collection_actor(policy_network, device)
         self.continuous = isinstance(envs[0].action_space, gym.spaces.Box)
         self.episode = 0           # finished training episodes so far
@@ -1665,7 +1666,8 @@ class NumpyPolicyNetwork:
 
     A step's forward pass is a dozen operations on the 4 states of the 4 envs. PyTorch spends
     a fixed few microseconds on each (its dispatcher, nn.Module's call), numpy about one, so the
-    same math costs ~26 us a call here against ~70 in torch (benchmarks/where_time_goes.py).
+    same math, with the sampling, costs ~33 us a call here against ~94 in torch
+    (benchmarks/where_time_goes.py).
     The arrays are views of the network's own parameters and buffers: Adam updates them in
     place, so every update shows here at once. Its probabilities equal the network's up to
     float32 rounding (tests/test_policies.py), so a sampled action differs only where u falls
