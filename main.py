@@ -1682,13 +1682,16 @@ class NumpyPolicyNetwork:
 
     def probabilities(self, states):
         """pi(.|s) = softmax(f(s; theta)) for a batch of states, as PolicyNetwork.forward."""
-        x = (states - self.center) / self.half_range * self.keep
-        (w1, b1), (w2, b2), (w3, b3) = self.layers
-        x = np.maximum(x @ w1.T + b1, 0)
-        x = np.maximum(x @ w2.T + b2, 0)
-        logits = x @ w3.T + b3
-        e = np.exp(logits - logits.max(axis=1, keepdims=True))   # softmax, safe from overflow
-        return e / e.sum(axis=1, keepdims=True)
+        # Diverged weights give inf and NaN here silently, as in torch: check_finite stops the
+        # run at the next update with one line that names the cure.
+        with np.errstate(over='ignore', invalid='ignore'):
+            x = (states - self.center) / self.half_range * self.keep
+            (w1, b1), (w2, b2), (w3, b3) = self.layers
+            x = np.maximum(x @ w1.T + b1, 0)
+            x = np.maximum(x @ w2.T + b2, 0)
+            logits = x @ w3.T + b3
+            e = np.exp(logits - logits.max(axis=1, keepdims=True))   # softmax, safe from overflow
+            return e / e.sum(axis=1, keepdims=True)
 
     def sample(self, x, rng):
         return sample_categorical(self.probabilities(x.numpy()), rng)
