@@ -1667,11 +1667,10 @@ class NumpyPolicyNetwork:
     A step's forward pass is a dozen operations on the 4 states of the 4 envs. PyTorch spends
     a fixed few microseconds on each (its dispatcher, nn.Module's call), numpy about one, so the
     same math, with the sampling, costs ~33 us a call here against ~94 in torch
-    (benchmarks/where_time_goes.py).
-    The arrays are views of the network's own parameters and buffers: Adam updates them in
-    place, so every update shows here at once. Its probabilities equal the network's up to
-    float32 rounding (tests/test_policies.py), so a sampled action differs only where u falls
-    within ~1e-7 of a cumulative probability."""
+    (benchmarks/where_time_goes.py). The arrays are views of the network's own parameters and
+    buffers: Adam updates them in place, so every update shows here at once. Its probabilities
+    equal the network's up to float32 rounding (tests/test_policies.py), so a sampled action
+    could differ only where u falls within ~1e-7 of a cumulative probability."""
 
     def __init__(self, network):
         scale = network.scale
