@@ -492,9 +492,8 @@ class REINFORCE:
         self.value_optimizer = optim.Adam(value_network.parameters(),
                                           lr=config['VALUE_LEARNING_RATE'])
         # What chooses the actions during collection: the policy network, or for the MLP on the
-        # CPU the same network's forward pass in numpy, on the same weights (plumbing:
-        # NumpyPolicyNetwork). The same actions, sooner: a default run trains in ~0.73 of the
-        # time (README: Throughput).
+        # CPU the same forward pass in numpy on the same weights, which picks the same actions
+        # sooner (plumbing: NumpyPolicyNetwork; README: Throughput).
         self.actor = collection_actor(policy_network, device)
         self.continuous = isinstance(envs[0].action_space, gym.spaces.Box)
         self.episode = 0           # finished training episodes so far
