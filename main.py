@@ -89,10 +89,11 @@ EVAL_GIVE_UP = True           # True: an evaluation ends once it can no longer p
 # What makes REINFORCE work on MountainCar (each is measured in README.md). The values of the
 # flags that the Optuna study tunes (Optimizer.SEARCH_SPACE) are its best trial's, rounded.
 TRAIN_TIME_LIMIT = 10_000     # steps before a training episode is cut off; None: never (article)
+ACTION_REPEAT = 4             # each action is held for this many env steps; 1: a new one every step
 BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of the cut; False: 0
 NUM_ENVS = 4                  # environments stepped side by side, one batched forward pass
 EPISODES_PER_UPDATE = 8       # update once this many episodes have finished (the article: 1) ...
-UPDATE_STEPS = 1024           # ... or once the finished ones hold this many steps; None: no cap
+UPDATE_STEPS = 1024           # ... or once the finished ones hold this many env steps; None: no cap
 MAX_LAG = None                # learn only from steps sampled <= this many updates ago; None: all
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
 VALUE_LEARNING_RATE = 1.15e-3  # Adam learning rate of the value network
@@ -130,13 +131,16 @@ FLAGS = [name for name in globals() if name.isupper()]
 # it trains for 20 minutes and evaluates on fewer episodes; at the MLP's learning rates it
 # collapsed onto one action within minutes (README: the CNN). POLICY='lstm': the same collapse;
 # with these (smaller steps, a bigger entropy bonus, twice the episodes an update) it solved the
-# task with the velocity hidden within 20 minutes on 4 seeds of 7 (README: the LSTM).
+# task with the velocity hidden within 20 minutes on 4 seeds of 7 (README: the LSTM). All three
+# were measured acting at every step (ACTION_REPEAT=1), before the feed-forward policy's default
+# began to hold its actions.
 VARIANT_DEFAULTS = {
-    ('ENV_ID', 'MountainCarContinuous-v0'): {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
+    ('ENV_ID', 'MountainCarContinuous-v0'): {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False,
+                                             'ACTION_REPEAT': 1},
     ('POLICY', 'lstm'): {'MAX_TRAIN_SECONDS': 1200.0, 'LEARNING_RATE': 6e-4, 'ENTROPY_COEF': 0.02,
-                         'EPISODES_PER_UPDATE': 16, 'UPDATE_STEPS': 4096},
+                         'EPISODES_PER_UPDATE': 16, 'UPDATE_STEPS': 4096, 'ACTION_REPEAT': 1},
     ('POLICY', 'cnn'): {'MAX_TRAIN_SECONDS': 1200.0, 'EVAL_EPISODES': 20,
-                        'LEARNING_RATE': 2.5e-4, 'VALUE_LEARNING_RATE': 2.5e-4},
+                        'LEARNING_RATE': 2.5e-4, 'VALUE_LEARNING_RATE': 2.5e-4, 'ACTION_REPEAT': 1},
 }
 ENV_IDS = ('MountainCar-v0', 'MountainCarContinuous-v0')
 
@@ -201,8 +205,10 @@ class Policy(nn.Module):
     """What REINFORCE and the evaluation ask of a policy network, besides distribution() and
     sample(): start(n) before stepping n envs, forget(i) when env i starts a new episode, and
     greedy(states). A feed-forward policy remembers nothing, so the first two do nothing.
-    frames: whether it sees the env's rendered frames rather than its state."""
+    frames: whether it sees the env's rendered frames rather than its state. action_repeat: the
+    env steps it holds each action for (ACTION_REPEAT), in training and in every evaluation."""
     frames = False
+    action_repeat = 1
 
     def start(self, n_envs):
         pass
@@ -445,13 +451,15 @@ def compute_discounted_rewards(rewards, gamma, final_value=0.0):
 
 @dataclass
 class Episode:
-    """One finished episode: observations s_t, actions a_t, rewards r_t, and how it ended."""
+    """One finished episode: observations s_t, actions a_t, rewards r_t, and how it ended. A
+    step t is one action, held for ACTION_REPEAT env steps, and r_t the sum of their rewards."""
     observations: np.ndarray  # (T, state_dim) float32, or (T, *frame_shape) uint8 frames
     actions: np.ndarray       # (T,) int64, or (T, action_dim) float32 for continuous actions
     rewards: np.ndarray       # (T,) float32
     terminated: bool          # True: reached the goal; False: cut off by the time limit
     final_observation: np.ndarray  # s_T, the observation after the last step
     sampled_by: np.ndarray    # (T,) int32: the updates made before step t, i.e. the policy that chose a_t
+    env_steps: int            # the env's steps: T x ACTION_REPEAT, less where the last action ended it
 
 
 def reinforce_loss(policy_network, observations, actions, advantages, entropy_coef, lengths=None):
@@ -485,7 +493,9 @@ class REINFORCE:
         self.value_network = value_network
         self.config = config
         self.device = device
-        self.gamma = config['GAMMA']
+        # GAMMA discounts one env step; a step of the agent holds ACTION_REPEAT of them, so its
+        # discount is gamma^k: the returns look as far ahead in env steps whatever k is.
+        self.gamma = config['GAMMA'] ** config['ACTION_REPEAT']
         # Each trainer builds its own Adam (the article passed one in, and Optuna's trials then
         # shared one network and its optimizer's moments).
         self.optimizer = optim.Adam(policy_network.parameters(), lr=config['LEARNING_RATE'])
@@ -636,7 +646,8 @@ class REINFORCE:
         self.policy_network.start(len(self.envs))
 
     def new_recorder(self):
-        return EpisodeRecorder(self.envs[0].observation_space, self.continuous)
+        return EpisodeRecorder(self.envs[0].observation_space, self.continuous,
+                               self.config['ACTION_REPEAT'])
 
     @torch.inference_mode()   # no autograd bookkeeping: cheaper than no_grad on a batch of a few
     def sample_actions(self, observations):
@@ -663,17 +674,18 @@ class REINFORCE:
                and self.env_steps < max_env_steps):
             actions = self.sample_actions(self.observations).tolist()  # plain ints step faster
             for i, (env, action, recorder) in enumerate(zip(self.envs, actions, self.recorders)):
-                next_observation, reward, terminated, truncated, _ = env.step(action)
+                # one step of the agent: ACTION_REPEAT env steps (see ActionRepeat)
+                next_observation, reward, terminated, truncated, info = env.step(action)
                 recorder.add(self.observations[i], action, reward, self.updates)
+                self.env_steps += info['env_steps']
                 # The article ended episodes on `terminated` only; `truncated` ends them too.
                 if terminated or truncated:
-                    finished.append(recorder.finish(terminated, next_observation))
-                    finished_steps += len(recorder.actions)
+                    finished.append(recorder.finish(terminated, next_observation, info['env_steps']))
+                    finished_steps += finished[-1].env_steps
                     self.recorders[i] = self.new_recorder()
                     self.policy_network.forget(i)   # a recurrent policy's memory of env i
                     next_observation, _ = env.reset()
                 self.observations[i] = next_observation
-            self.env_steps += len(self.envs)
         return finished
 
     # --- the update --------------------------------------------------------------------------
@@ -853,9 +865,10 @@ class EpisodeRecorder:
     pixels; no Python object per step), so that an episode of tens of thousands of steps costs
     kilobytes, not megabytes."""
 
-    def __init__(self, observation_space, continuous=False):
+    def __init__(self, observation_space, continuous=False, action_repeat=1):
         self.observation_space = observation_space
         self.continuous = continuous
+        self.action_repeat = action_repeat
         # a state is float32 features; a stack of frames (POLICY='cnn'), uint8 pixels
         self.observations = array.array('B' if observation_space.dtype == np.uint8 else 'f')
         self.actions = array.array('f' if continuous else 'q')
@@ -870,7 +883,8 @@ class EpisodeRecorder:
         self.rewards.append(reward)
         self.sampled_by.append(sampled_by)
 
-    def finish(self, terminated, final_observation):
+    def finish(self, terminated, final_observation, last_env_steps):
+        """The episode, which ended last_env_steps into its last action's ACTION_REPEAT."""
         if self.continuous:
             actions = np.frombuffer(self.actions, dtype=np.float32).reshape(len(self.rewards), -1)
         else:
@@ -883,6 +897,7 @@ class EpisodeRecorder:
             terminated=terminated,
             final_observation=final_observation,
             sampled_by=np.frombuffer(self.sampled_by, dtype=np.int32),
+            env_steps=(len(self.rewards) - 1) * self.action_repeat + last_env_steps,
         )
 
 
@@ -912,11 +927,12 @@ def explained_variance(returns, baseline, has_baseline=True):
 
 
 def episode_means(episodes):
-    """The mean return and length of finished episodes, and the share that reached the goal."""
+    """The mean return and length (env steps) of finished episodes, and the share that
+    reached the goal."""
     if not episodes:
         return float('nan'), float('nan'), float('nan')
     return (float(np.mean([e.rewards.sum() for e in episodes])),
-            float(np.mean([len(e.rewards) for e in episodes])),
+            float(np.mean([e.env_steps for e in episodes])),
             float(np.mean([e.terminated for e in episodes])))
 
 
@@ -953,7 +969,8 @@ def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'
     evaluation then ends after 111 steps instead of 200, with the same pass or fail.
     progress, a Progress, if given, counts the steps of the longest episode.
     """
-    envs = [make_env(env_id, policy_network.frames) for _ in range(n_episodes)]
+    envs = [make_env(env_id, policy_network.frames, policy_network.action_repeat)
+            for _ in range(n_episodes)]
     observations = np.stack([env.reset(seed=first_seed + i)[0] for i, env in enumerate(envs)])
     returns = [0.0] * n_episodes
     reached_goal = [False] * n_episodes
@@ -972,7 +989,7 @@ def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'
                 still_running.append(i)
         running = still_running
         if progress is not None:
-            progress.update(progress.done + 1)
+            progress.update(progress.done + policy_network.action_repeat)
     for env in envs:
         env.close()
     # complete=False: given up, and 'mean' is an upper bound of what the full evaluation scores
@@ -990,15 +1007,16 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
 
     The article's VideoRecorder is gone from Gymnasium 1.x; we render rgb_array frames.
     """
-    env = make_env(env_id, policy_network.frames, render_mode='rgb_array')
+    env = make_env(env_id, policy_network.frames, policy_network.action_repeat,
+                   render_mode='rgb_array')
     observation, _ = env.reset(seed=seed)
     policy_network.start(1)
     frames = [env.render()]
+    wrapper(env, ActionRepeat).film = frames    # every env step's frame, not only each action's
     done = False
     while not done:
         action = greedy_actions(policy_network, observation[None], device)[0]
         observation, _, terminated, truncated, _ = env.step(action)
-        frames.append(env.render())
         done = terminated or truncated
     fps = env.metadata.get('render_fps', 30)
     env.close()
@@ -1015,7 +1033,7 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
 
 def show_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'):
     """RENDER_MODE='human': greedy episodes in a window."""
-    env = make_env(env_id, render_mode='human')
+    env = make_env(env_id, action_repeat=policy_network.action_repeat, render_mode='human')
     for k in range(n_episodes):
         observation, _ = env.reset(seed=first_seed + k)
         policy_network.start(1)
@@ -1424,9 +1442,9 @@ def check_config(config):
             f"POLICY_AVERAGE={config['POLICY_AVERAGE']}: must be in (0, 1]")
     for name in ('LEARNING_RATE', 'VALUE_LEARNING_RATE', 'RETURN_SCALE'):
         require(config[name] > 0, f"{name}={config[name]}: must be > 0")
-    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'EVAL_EPISODES', 'CONFIRM_EPISODES',
-                 'EVAL_INTERVAL', 'HIDDEN_DIM', 'TRAINING_EPISODES', 'MAX_ENV_STEPS', 'FINETUNE_TRIALS',
-                 'FINETUNE_STEPS', 'FINETUNE_SEEDS'):
+    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'ACTION_REPEAT', 'EVAL_EPISODES',
+                 'CONFIRM_EPISODES', 'EVAL_INTERVAL', 'HIDDEN_DIM', 'TRAINING_EPISODES',
+                 'MAX_ENV_STEPS', 'FINETUNE_TRIALS', 'FINETUNE_STEPS', 'FINETUNE_SEEDS'):
         require(config[name] >= 1, f"{name}={config[name]}: must be at least 1")
     require(config['ENTROPY_COEF'] >= 0, f"ENTROPY_COEF={config['ENTROPY_COEF']}: must be >= 0")
     require(config['MAX_TRAIN_SECONDS'] > 0, f"MAX_TRAIN_SECONDS={config['MAX_TRAIN_SECONDS']}: must be > 0")
@@ -1554,22 +1572,53 @@ def seed_everything(seed):
     torch.manual_seed(seed)
 
 
-def make_env(env_id, frames=False, **kwargs):
-    """gym.make, and for continuous actions a wrapper that clips them to the action space:
-    a Gaussian's sample can fall outside it, and MountainCarContinuous charges its energy
-    penalty on the action as given. frames=True: the observations are the env's rendered
-    frames (POLICY='cnn'), see FrameObservation."""
+def make_env(env_id, frames=False, action_repeat=1, **kwargs):
+    """gym.make, each action held for action_repeat steps (ActionRepeat), and for continuous
+    actions a wrapper that clips them to the action space: a Gaussian's sample can fall outside
+    it, and MountainCarContinuous charges its energy penalty on the action as given.
+    frames=True: the observations are the env's rendered frames (POLICY='cnn'), see
+    FrameObservation."""
     if frames:
         kwargs['render_mode'] = 'rgb_array'
     if kwargs.get('render_mode') == 'rgb_array':
         # rgb_array frames need no window: SDL's dummy driver stops pygame looking for a display
         os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')
-    env = gym.make(env_id, **kwargs)
+    env = ActionRepeat(gym.make(env_id, **kwargs), action_repeat)
     if frames:
         return gym.wrappers.FrameStackObservation(FrameObservation(env), FRAME_STACK)
     if isinstance(env.action_space, gym.spaces.Box):
         env = gym.wrappers.ClipAction(env)
     return env
+
+
+class ActionRepeat(gym.Wrapper):
+    """One step of the agent is `repeat` steps of the env with the same action (fewer if the
+    episode ends first), their rewards summed; info['env_steps'] says how many it took.
+
+    ACTION_REPEAT (the article: a new action every step). MountainCar's car moves a little per
+    step and its best policies push the same way for dozens of steps, so holding each action for
+    4 loses little (the best mean return over 1,000 starts, ...) and makes an episode of ~110 steps
+    ~28 decisions: a quarter of the forward passes and of the batch an update learns from, and a
+    return whose credit reaches back over a quarter of the steps. Frame skipping, as DQN's Atari
+    agents did (every 4th frame). The env itself is untouched: its time limit and reward count
+    every env step, so a return is still the sum of the env's rewards. film: a list that, when
+    given, gets each env step's rendered frame (a video shows all of them)."""
+
+    def __init__(self, env, repeat):
+        super().__init__(env)
+        self.repeat = repeat
+        self.film = None
+
+    def step(self, action):
+        total = 0.0
+        for steps in range(1, self.repeat + 1):
+            observation, reward, terminated, truncated, info = self.env.step(action)
+            total += reward
+            if self.film is not None:
+                self.film.append(self.env.render())
+            if terminated or truncated:
+                break
+        return observation, total, terminated, truncated, {**info, 'env_steps': steps}
 
 
 class FrameObservation(gym.ObservationWrapper):
@@ -1601,6 +1650,7 @@ def make_training_envs(config):
     # Gymnasium's passive env checker validates an env's API on its first steps, then only adds
     # a wrapper call to every step: off for the training envs (faster), on for evaluation.
     return [make_env(config['ENV_ID'], frames=config['POLICY'] == 'cnn',
+                     action_repeat=config['ACTION_REPEAT'],
                      max_episode_steps=-1 if limit is None else limit, disable_env_checker=True)
             for _ in range(config['NUM_ENVS'])]
 
@@ -1632,12 +1682,14 @@ def build_networks(config, env, device):
     if cls is CNNPolicyNetwork:
         policy = cls(**args)
         value = CNNValueNetwork(args['frame_shape'], config['HIDDEN_DIM'])
-        return policy.to(device), value.to(device)
-    bounds = (env.observation_space.low, env.observation_space.high) if config['SCALE_OBS'] else (None, None)
-    policy = cls(**args, obs_low=bounds[0], obs_high=bounds[1])
-    # The baseline sees the whole state even with HIDE_VELOCITY: any b(s_t) that does not depend
-    # on a_t leaves the gradient unbiased, and it is used in training only, never to act.
-    value = ValueNetwork(args['state_dim'], config['HIDDEN_DIM'], *bounds)
+    else:
+        bounds = ((env.observation_space.low, env.observation_space.high) if config['SCALE_OBS']
+                  else (None, None))
+        policy = cls(**args, obs_low=bounds[0], obs_high=bounds[1])
+        # The baseline sees the whole state even with HIDE_VELOCITY: any b(s_t) that does not
+        # depend on a_t leaves the gradient unbiased, and it is used in training only, never to act.
+        value = ValueNetwork(args['state_dim'], config['HIDDEN_DIM'], *bounds)
+    policy.action_repeat = config['ACTION_REPEAT']
     return policy.to(device), value.to(device)
 
 
@@ -2012,6 +2064,8 @@ def policy_from_checkpoint(checkpoint, path):
         raise UsageError(f"MODEL_PATH={path}: an unknown policy network {name!r}")
     cls = POLICY_CLASSES[name]
     policy = cls(**checkpoint['network'])
+    # it acts as it was trained to (a checkpoint from before ACTION_REPEAT acted every step)
+    policy.action_repeat = checkpoint['config'].get('ACTION_REPEAT', 1)
     try:
         policy.load_state_dict(checkpoint['model'])
     except RuntimeError:
@@ -2116,8 +2170,13 @@ def restore_env_state(env, saved):
 
 def time_limit(env):
     """The env's TimeLimit wrapper, or None (TRAIN_TIME_LIMIT=None)."""
+    return wrapper(env, gym.wrappers.TimeLimit)
+
+
+def wrapper(env, cls):
+    """The wrapper of class cls in env's stack of wrappers, or None."""
     while isinstance(env, gym.Wrapper):
-        if isinstance(env, gym.wrappers.TimeLimit):
+        if isinstance(env, cls):
             return env
         env = env.env
     return None

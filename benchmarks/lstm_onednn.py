@@ -50,7 +50,7 @@ def batch_of_episodes(n=4, length=5000):
     return [main.Episode(rng.uniform(-1, 0.5, (length, 2)).astype(np.float32),
                          rng.integers(0, 3, length), -np.ones(length, np.float32), False,
                          final_observation=np.zeros(2, np.float32),
-                         sampled_by=np.zeros(length, np.int32))
+                         sampled_by=np.zeros(length, np.int32), env_steps=length)
             for _ in range(n)]
 
 

@@ -66,7 +66,7 @@ def update_cost(threads, repeats=3):
     episodes = [main.Episode(rng.uniform(-1, 0.5, (5000, 2)).astype(np.float32),
                              rng.integers(0, 3, 5000), -np.ones(5000, np.float32), False,
                              final_observation=np.zeros(2, np.float32),
-                             sampled_by=np.zeros(5000, np.int32))
+                             sampled_by=np.zeros(5000, np.int32), env_steps=5000)
                 for _ in range(32)]
     seconds = []
     with main.torch_threads(threads):      # as REINFORCE.train runs an update

@@ -47,6 +47,7 @@ def test_values_are_typed_by_the_default():
     ('TRAIN_TIME_LIMIT=0', 'TRAIN_TIME_LIMIT'),
     ('MAX_LAG=-1', 'MAX_LAG=-1: must be at least 0'),
     ('MAX_LAG=2.5', 'MAX_LAG'),
+    ('ACTION_REPEAT=0', 'ACTION_REPEAT=0: must be at least 1'),
 ])
 def test_bad_flags_are_refused(arg, words):
     with pytest.raises(main.UsageError, match=None) as error:

@@ -26,6 +26,21 @@ def test_discounted_rewards_of_mountaincar_steps():
     assert main.compute_discounted_rewards([], gamma).shape == (0,)
 
 
+@pytest.mark.parametrize('repeat', [1, 4])
+def test_an_action_held_for_k_steps_is_discounted_by_gamma_to_the_k(tiny, monkeypatch, repeat):
+    # an action that holds for k env steps moves the next one k steps on: G_t = r_t + gamma^k G_{t+1}
+    seen, compute = [], main.compute_discounted_rewards
+
+    def spy(rewards, gamma, final_value=0.0):
+        seen.append(gamma)
+        return compute(rewards, gamma, final_value)
+    config = main.parse_flags([*tiny, 'GAMMA=0.99', f'ACTION_REPEAT={repeat}'])
+    trainer = main.build_trainer(config, torch.device('cpu'))
+    monkeypatch.setattr(main, 'compute_discounted_rewards', spy)
+    trainer.update_policy(trainer.collect_episodes(4))
+    assert seen and all(gamma == pytest.approx(0.99 ** repeat, rel=1e-12) for gamma in seen)
+
+
 def test_a_cut_episode_returns_end_with_the_final_value():
     # G_t = sum_{k < T - t} gamma^k r_{t+k} + gamma^(T - t) * G_T, with G_T = V(s_T) at a cut
     rewards, gamma, final_value = [-1.0, -1.0, 2.0, -1.0], 0.9, -7.5
@@ -40,7 +55,7 @@ def episode(T, terminated, rng):
     return main.Episode(rng.normal(size=(T, 2)).astype(np.float32), rng.integers(0, 3, T),
                         -np.ones(T, dtype=np.float32), terminated,
                         final_observation=rng.normal(size=2).astype(np.float32),
-                        sampled_by=np.zeros(T, np.int32))
+                        sampled_by=np.zeros(T, np.int32), env_steps=T)
 
 
 @pytest.mark.parametrize('bootstrap', [True, False])

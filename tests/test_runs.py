@@ -46,15 +46,22 @@ def test_threads_apply_to_the_update_only(tiny, monkeypatch):
     assert torch.get_num_threads() == 1          # collection and evaluation run on one
 
 
-def test_collector_counts_steps_and_respects_the_time_limit(tiny):
-    trainer = tiny_trainer(tiny)
+@pytest.mark.parametrize('repeat', [1, 3, 4])
+def test_collector_counts_steps_and_respects_the_time_limit(tiny, repeat):
+    trainer = main.build_trainer(main.parse_flags([*tiny, f'ACTION_REPEAT={repeat}']),
+                                 torch.device('cpu'))
     episodes = trainer.collect_episodes(6)
     assert len(episodes) >= 6
     for e in episodes:
-        assert 1 <= len(e.rewards) <= 300
+        assert 1 <= e.env_steps <= 300
+        assert len(e.rewards) == -(-e.env_steps // repeat)       # an action per `repeat` steps
+        assert e.rewards.sum() == -e.env_steps                   # r = -1 for every env step
         assert e.observations.shape == (len(e.rewards), 2) and e.actions.shape == (len(e.rewards),)
-        assert e.terminated or len(e.rewards) == 300   # truncated only at the training limit
+        assert e.terminated or e.env_steps == 300   # truncated only at the training limit
         assert set(np.unique(e.actions)) <= {0, 1, 2}
+    # every env step counted once: those of the finished episodes and of those still running
+    running = sum(len(r.rewards) * repeat for r in trainer.recorders)
+    assert trainer.env_steps == sum(e.env_steps for e in episodes) + running
 
 
 def test_an_update_waits_for_its_episodes_or_for_update_steps(tiny):
@@ -66,18 +73,20 @@ def test_an_update_waits_for_its_episodes_or_for_update_steps(tiny):
     # finished on the same step)
     batch = trainer.collect_episodes(4, max_steps=1)
     assert 1 <= len(batch) < 4
-    lengths = [len(e.rewards) for e in trainer.collect_episodes(100, max_steps=500)]
+    # max_steps counts env steps (ACTION_REPEAT of them an action)
+    lengths = [e.env_steps for e in trainer.collect_episodes(100, max_steps=500)]
     assert sum(lengths) >= 500 and sum(lengths[:-len(trainer.envs)]) < 500 and len(lengths) < 100
 
 
 def test_each_step_records_the_policy_that_chose_it(tiny):
     trainer = main.build_trainer(main.parse_flags(tiny), torch.device('cpu'))
-    assert trainer.collect_episodes(100, max_env_steps=400) == []   # 100 steps of each env
+    assert trainer.collect_episodes(100, max_env_steps=400) == []   # 100 steps of each env,
+    actions = 100 // trainer.config['ACTION_REPEAT']                # 25 actions of 4 steps
     trainer.updates = 1                                             # as if pi had been updated
     begun_before = [e for e in trainer.collect_episodes(4) if e.sampled_by[0] == 0]
     assert len(begun_before) == 4
     for e in begun_before:
-        assert e.sampled_by.tolist() == [0] * 100 + [1] * (len(e.rewards) - 100)
+        assert e.sampled_by.tolist() == [0] * actions + [1] * (len(e.rewards) - actions)
 
 
 def test_collector_keeps_the_state_after_the_last_step(tiny):
@@ -88,9 +97,10 @@ def test_collector_keeps_the_state_after_the_last_step(tiny):
     env.reset(seed=0)
     for e in episodes:
         assert e.sampled_by[0] <= trainer.updates
-        # s_T is what the env gives for the last action from the last recorded state
+        # s_T is what the env gives for the last action, held, from the last recorded state
         env.state = e.observations[-1].astype(np.float64)
-        final_observation, _, terminated, _, _ = env.step(int(e.actions[-1]))
+        for _ in range(e.env_steps - (len(e.rewards) - 1) * trainer.config['ACTION_REPEAT']):
+            final_observation, _, terminated, _, _ = env.step(int(e.actions[-1]))
         np.testing.assert_allclose(e.final_observation, final_observation, rtol=1e-6)
         assert terminated == e.terminated
 
@@ -206,12 +216,14 @@ def test_params_file_round_trip_and_refusals(tmp_path):
     assert not (tmp_path / 'model').exists()
 
 
-def test_video_has_one_frame_per_step_plus_the_first(tmp_path):
+@pytest.mark.parametrize('repeat', [1, 4])
+def test_video_has_one_frame_per_step_plus_the_first(tmp_path, repeat):
     torch.manual_seed(0)
     policy = main.PolicyNetwork(2, 3, 16)
+    policy.action_repeat = repeat
     path = tmp_path / 'video.mp4'
     frames = main.record_video(policy, 'MountainCar-v0', str(path), seed=5)
-    # an untrained policy does not reach the goal: 200 steps, so 201 frames
+    # an untrained policy does not reach the goal: 200 env steps (50 actions of 4), so 201 frames
     assert frames == 201
     reader = imageio.get_reader(str(path))
     read = [frame for frame in reader]
@@ -295,6 +307,73 @@ class PushWithVelocity(main.Policy):
         return torch.distributions.Categorical(probs=self(x))
 
     sample = main.PolicyNetwork.sample     # samples from forward's probabilities
+
+
+@pytest.mark.parametrize('seed', [0, 5])     # episodes of 123 and 124 steps: 30 actions and 3
+def test_an_action_repeat_is_the_same_action_stepped_again(seed):   # steps, or 31 actions
+    """One step of ActionRepeat(env, 4): four steps of the env with that action, their rewards
+    summed, fewer where the episode ends, and every frame filmed when asked."""
+    held = main.make_env('MountainCar-v0', action_repeat=4, render_mode='rgb_array')
+    plain = main.make_env('MountainCar-v0')
+    held.reset(seed=seed)
+    observation, _ = plain.reset(seed=seed)
+    frames = main.wrapper(held, main.ActionRepeat).film = []
+    done, env_steps, rewards = False, 0, 0.0
+    while not done:
+        action = 2 if observation[1] >= 0 else 0     # push with the velocity: ends in ~120 steps
+        got, reward, terminated, truncated, info = held.step(action)
+        total = 0.0
+        for steps in range(1, 5):
+            observation, r, plain_terminated, plain_truncated, _ = plain.step(action)
+            total += r
+            if plain_terminated or plain_truncated:
+                break
+        assert info['env_steps'] == steps and reward == total == -steps
+        np.testing.assert_array_equal(got, observation)
+        assert (terminated, truncated) == (plain_terminated, plain_truncated)
+        done, env_steps, rewards = terminated or truncated, env_steps + steps, rewards + reward
+    assert terminated and env_steps == {0: 123, 5: 124}[seed]
+    assert len(frames) == env_steps == -rewards     # a frame for every env step, not every action
+    assert all(frame.shape == (400, 600, 3) for frame in frames)
+
+
+def test_a_checkpoint_acts_with_the_action_repeat_it_was_trained_with(tiny, tmp_path):
+    model = tmp_path / 'm.pth'
+    result = run_main([*tiny, 'ACTION_REPEAT=3', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    policy = main.load_policy(str(model))
+    assert policy.action_repeat == 3
+    # TRAIN=False, whatever ACTION_REPEAT says now, evaluates it as it was trained
+    shown = run_main(['TRAIN=False', f'MODEL_PATH={model}', 'SAVE_VIDEO=False', 'EVAL_EPISODES=3',
+                      'ACTION_REPEAT=1'], tmp_path)
+    assert shown.returncode == 0, shown.stderr
+    want = main.evaluate_policy(policy, 'MountainCar-v0', 3, main.TEST_SEED)
+    assert f"greedy mean return {want['mean']:.2f}" in shown.stdout
+    # a checkpoint of a main.py from before the flag acted at every step
+    checkpoint = torch.load(model, weights_only=True)
+    del checkpoint['config']['ACTION_REPEAT']
+    torch.save(checkpoint, tmp_path / 'old.pth')
+    assert main.load_policy(str(tmp_path / 'old.pth')).action_repeat == 1
+
+
+def test_an_evaluation_holds_each_action_for_the_policys_action_repeat():
+    policy = PushWithVelocity()
+    policy.action_repeat = 4
+    got = main.evaluate_policy(policy, 'MountainCar-v0', 10, 7)['returns']
+    want = []
+    for seed in range(7, 17):
+        env = main.gym.make('MountainCar-v0')
+        observation, _ = env.reset(seed=seed)
+        total, done, t = 0.0, False, 0
+        while not done:
+            if t % 4 == 0:
+                action = 2 if observation[1] >= 0 else 0
+            observation, reward, terminated, truncated, _ = env.step(action)
+            total, done, t = total + reward, terminated or truncated, t + 1
+        want.append(total)
+    assert got == want
+    policy.action_repeat = 1
+    assert main.evaluate_policy(policy, 'MountainCar-v0', 10, 7)['returns'] != want
 
 
 @pytest.mark.parametrize('pass_mark', [-110.0, -119.0, -150.0])
