@@ -81,8 +81,8 @@ EVAL_EPISODES = 100           # greedy episodes in each evaluation, on seeds nev
 # Budgets: training stops at whichever comes first
 MAX_ENV_STEPS = 20_000_000    # most environment steps of training
 MAX_TRAIN_SECONDS = 540.0     # most seconds of training, checked after each update (< 10 min)
-STOP_RETURN = -105.0          # stop once an evaluation averages at least this; None: never
-CONFIRM_EPISODES = 500        # greedy episodes, on fresh seeds, that must confirm STOP_RETURN
+STOP_RETURN = -104.5          # stop once an evaluation averages at least this; None: never
+CONFIRM_EPISODES = 1000       # greedy episodes, on fresh seeds, that must confirm STOP_RETURN
 EVAL_INTERVAL = 50_000        # evaluate (and print a line) every this many env steps
 EVAL_GIVE_UP = True           # True: an evaluation ends once it can no longer pass (same verdict)
 
@@ -132,15 +132,17 @@ FLAGS = [name for name in globals() if name.isupper()]
 # collapsed onto one action within minutes (README: the CNN). POLICY='lstm': the same collapse;
 # with these (smaller steps, a bigger entropy bonus, twice the episodes an update) it solved the
 # task with the velocity hidden within 20 minutes on 4 seeds of 7 (README: the LSTM). All three
-# were measured acting at every step (ACTION_REPEAT=1), before the feed-forward policy's default
-# began to hold its actions.
+# were measured with the feed-forward policy's stop rule and actions of then (a new action every
+# step, a stop at -105 confirmed on 500 episodes), and keep them.
+MEASURED_WITH = {'ACTION_REPEAT': 1, 'CONFIRM_EPISODES': 500}
 VARIANT_DEFAULTS = {
-    ('ENV_ID', 'MountainCarContinuous-v0'): {'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False,
-                                             'ACTION_REPEAT': 1},
-    ('POLICY', 'lstm'): {'MAX_TRAIN_SECONDS': 1200.0, 'LEARNING_RATE': 6e-4, 'ENTROPY_COEF': 0.02,
-                         'EPISODES_PER_UPDATE': 16, 'UPDATE_STEPS': 4096, 'ACTION_REPEAT': 1},
-    ('POLICY', 'cnn'): {'MAX_TRAIN_SECONDS': 1200.0, 'EVAL_EPISODES': 20,
-                        'LEARNING_RATE': 2.5e-4, 'VALUE_LEARNING_RATE': 2.5e-4, 'ACTION_REPEAT': 1},
+    ('ENV_ID', 'MountainCarContinuous-v0'): {**MEASURED_WITH, 'STOP_RETURN': 93.0,
+                                             'EVAL_GIVE_UP': False},
+    ('POLICY', 'lstm'): {**MEASURED_WITH, 'STOP_RETURN': -105.0, 'MAX_TRAIN_SECONDS': 1200.0,
+                         'LEARNING_RATE': 6e-4, 'ENTROPY_COEF': 0.02, 'EPISODES_PER_UPDATE': 16,
+                         'UPDATE_STEPS': 4096},
+    ('POLICY', 'cnn'): {**MEASURED_WITH, 'STOP_RETURN': -105.0, 'MAX_TRAIN_SECONDS': 1200.0,
+                        'EVAL_EPISODES': 20, 'LEARNING_RATE': 2.5e-4, 'VALUE_LEARNING_RATE': 2.5e-4},
 }
 ENV_IDS = ('MountainCar-v0', 'MountainCarContinuous-v0')
 
@@ -627,7 +629,10 @@ class REINFORCE:
         if stop is None or result['mean'] < stop:
             return False
         # The best of many noisy evaluations overstates the policy: confirm on fresh seeds, on
-        # more of them (100 greedy returns have a standard error of about 1.2; 500, about 0.5).
+        # more of them (100 greedy returns have a standard error of about 1.1; 1,000, about 0.35).
+        # A run may try many confirmations, and the one that passes tends to be a lucky one:
+        # hence a stop half a point above -105 and 1,000 episodes, where a saved policy still
+        # scores -105 or better on starts it never saw (README: Time to solve).
         confirmation = self.validate(self.config['CONFIRM_EPISODES'], pass_mark=stop)
         verdict = 'Stopping' if confirmation['mean'] >= stop else 'Not confirmed, going on'
         found = (f"{confirmation['mean']:.1f}" if confirmation['complete']
