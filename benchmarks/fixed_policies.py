@@ -3,7 +3,8 @@
     python benchmarks/fixed_policies.py
 
 "Push in the direction the car is moving" (full thrust) needs no learning. It prints its greedy
-mean return over the 1,000 held-out starts on MountainCar-v0 and on MountainCarContinuous-v0.
+mean return over the 1,000 held-out starts on MountainCar-v0 (choosing every step, and holding
+each action for 2, 4 and 8 steps: ACTION_REPEAT) and on MountainCarContinuous-v0.
 """
 import os
 import sys
@@ -29,8 +30,16 @@ class PushWithVelocity(main.Policy):
         return torch.distributions.Categorical(probs=torch.nn.functional.one_hot(push_right.long() * 2, 3).float())
 
 
+def heldout_score(env_id, continuous, action_repeat=1):
+    policy = PushWithVelocity(continuous)
+    policy.action_repeat = action_repeat
+    return main.evaluate_policy(policy, env_id, HELDOUT_EPISODES, HELDOUT_SEED)
+
+
 if __name__ == '__main__':
-    for env_id, continuous in (('MountainCar-v0', False), ('MountainCarContinuous-v0', True)):
-        result = main.evaluate_policy(PushWithVelocity(continuous), env_id, HELDOUT_EPISODES, HELDOUT_SEED)
-        print(f"{env_id}: push with the velocity, greedy mean return {result['mean']:.2f} "
-              f"+- {result['std']:.2f} over {HELDOUT_EPISODES} held-out starts, success {result['success']:.1%}")
+    runs = [('MountainCar-v0', False, k) for k in (1, 2, 4, 8)] + [('MountainCarContinuous-v0', True, 1)]
+    for env_id, continuous, k in runs:
+        result = heldout_score(env_id, continuous, k)
+        print(f"{env_id}, ACTION_REPEAT={k}: push with the velocity, greedy mean return "
+              f"{result['mean']:.2f} +- {result['std']:.2f} over {HELDOUT_EPISODES} held-out starts, "
+              f"success {result['success']:.1%}")
