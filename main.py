@@ -7,8 +7,8 @@ Run:   python main.py                      (train, evaluate, save model/model.pt
        python main.py FINETUNE=True        (run or join the Optuna study, then train with its best)
 
 With the default flags a laptop CPU teaches the car to cross the mountain by the Gym criterion
-(a greedy mean return >= -110 on the standard 200-step env) in about half a minute, and a run
-stops once a stricter mark is confirmed, in under two minutes. The file follows
+(a greedy mean return >= -110 on the standard 200-step env) in about ten seconds, and a run
+stops once a stricter mark is confirmed, in under a minute. The file follows
 the article's sections in order; every place where it departs from the article's code says why,
 and README.md lists them all.
 """
@@ -127,22 +127,23 @@ FLAGS = [name for name in globals() if name.isupper()]
 # The flags above are for the feed-forward policy on MountainCar-v0. For another ENV_ID or POLICY
 # these replace them, unless given on the command line. MountainCarContinuous-v0 (the Gaussian
 # policy): its rewards are not all -1, so an evaluation cannot give up early; its best policies
-# score ~94, so stop at 93 (threshold 90). POLICY='cnn': every step renders a frame (~3 ms), so
-# it trains for 20 minutes and evaluates on fewer episodes; at the MLP's learning rates it
-# collapsed onto one action within minutes (README: the CNN). POLICY='lstm': the same collapse;
-# with these (smaller steps, a bigger entropy bonus, twice the episodes an update) it solved the
-# task with the velocity hidden within 20 minutes on 4 seeds of 7 (README: the LSTM). All three
-# were measured with the feed-forward policy's stop rule and actions of then (a new action every
-# step, a stop at -105 confirmed on 500 episodes), and keep them.
-MEASURED_WITH = {'ACTION_REPEAT': 1, 'CONFIRM_EPISODES': 500}
+# score ~94, so stop at 93 (threshold 90); it was measured choosing an action every step and
+# confirming on 500 episodes, and keeps both. POLICY='cnn': each of its steps renders a frame
+# (~2.3 ms), so it trains for 20 minutes and evaluates on fewer episodes; at the MLP's learning
+# rates it collapsed onto one action within minutes; with these and each action held for 4
+# steps, it solved the task from the frames in 20 minutes (README: the CNN). POLICY='lstm': the
+# same collapse; with these (smaller steps, a bigger entropy bonus, twice the episodes an
+# update) and each action held for 4 steps it solved the task with the velocity hidden on 7
+# seeds of 7, in 37 s to 5 minutes (README: the LSTM). Both keep the stop rule they were first
+# measured with (-105, confirmed on 500 episodes).
+EARLIER_STOP_RULE = {'STOP_RETURN': -105.0, 'CONFIRM_EPISODES': 500}
 VARIANT_DEFAULTS = {
-    ('ENV_ID', 'MountainCarContinuous-v0'): {**MEASURED_WITH, 'STOP_RETURN': 93.0,
-                                             'EVAL_GIVE_UP': False},
-    ('POLICY', 'lstm'): {**MEASURED_WITH, 'STOP_RETURN': -105.0, 'MAX_TRAIN_SECONDS': 1200.0,
-                         'LEARNING_RATE': 6e-4, 'ENTROPY_COEF': 0.02, 'EPISODES_PER_UPDATE': 16,
-                         'UPDATE_STEPS': 4096},
-    ('POLICY', 'cnn'): {**MEASURED_WITH, 'STOP_RETURN': -105.0, 'MAX_TRAIN_SECONDS': 1200.0,
-                        'EVAL_EPISODES': 20, 'LEARNING_RATE': 2.5e-4, 'VALUE_LEARNING_RATE': 2.5e-4},
+    ('ENV_ID', 'MountainCarContinuous-v0'): {'ACTION_REPEAT': 1, 'CONFIRM_EPISODES': 500,
+                                             'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
+    ('POLICY', 'lstm'): {**EARLIER_STOP_RULE, 'MAX_TRAIN_SECONDS': 1200.0, 'LEARNING_RATE': 6e-4,
+                         'ENTROPY_COEF': 0.02, 'EPISODES_PER_UPDATE': 16, 'UPDATE_STEPS': 4096},
+    ('POLICY', 'cnn'): {**EARLIER_STOP_RULE, 'MAX_TRAIN_SECONDS': 1200.0, 'EVAL_EPISODES': 20,
+                        'LEARNING_RATE': 2.5e-4, 'VALUE_LEARNING_RATE': 2.5e-4},
 }
 ENV_IDS = ('MountainCar-v0', 'MountainCarContinuous-v0')
 
@@ -1603,14 +1604,16 @@ class ActionRepeat(gym.Wrapper):
     """One step of the agent is `repeat` steps of the env with the same action (fewer if the
     episode ends first), their rewards summed; info['env_steps'] says how many it took.
 
-    ACTION_REPEAT (the article: a new action every step). MountainCar's car moves a little per
-    step and its best policies push the same way for dozens of steps, so holding each action for
-    4 loses little (the best mean return over 1,000 starts, ...) and makes an episode of ~110 steps
-    ~28 decisions: a quarter of the forward passes and of the batch an update learns from, and a
-    return whose credit reaches back over a quarter of the steps. Frame skipping, as DQN's Atari
-    agents did (every 4th frame). The env itself is untouched: its time limit and reward count
-    every env step, so a return is still the sum of the env's rewards. film: a list that, when
-    given, gets each env step's rendered frame (a video shows all of them)."""
+    ACTION_REPEAT (the article: a new action every step). MountainCar's car moves little in a
+    step and good policies push the same way for dozens of steps, so holding each action for 4
+    loses little (a hand-written policy scores -119.3 choosing every step, -121.0 every 4th) and
+    turns an episode of ~110 steps into ~28 actions: a quarter of the forward passes and of the
+    rows an update learns from, and a return whose credit reaches back over a quarter of the
+    steps. It is frame skipping, as DQN's Atari agents acted on every 4th frame. The env itself
+    is untouched: its time limit and reward count every env step, so a return is still the sum
+    of the env's rewards (README: How it works, 11). film: a list that, when given, gets each
+    env step's rendered frame (a video shows all of them).
+    """
 
     def __init__(self, env, repeat):
         super().__init__(env)

@@ -67,3 +67,18 @@ def test_actor_speed_runs_both_ways_to_the_same_steps(tmp_path):
     assert len(runs) == 2 and runs['numpy'] == runs['torch'], out.stdout
     assert re.search(r'^numpy / torch, median of 1 pairs: [\d.]+ \([\d.]+\)$', out.stdout, re.MULTILINE)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_heldout_scores_a_checkpoint_as_it_was_trained(tmp_path):
+    model = tmp_path / 'm.pth'
+    trained = run_main([*TINY, 'ACTION_REPEAT=3', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    assert trained.returncode == 0, trained.stderr
+    out = run_benchmark('heldout.py', [str(model), '--episodes', '150'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    score = re.search(r'\(PolicyNetwork on MountainCar-v0\): greedy mean return (-[\d.]+) \+- [\d.]+ '
+                      r'over 150 held-out starts, success ([\d.]+)%', out.stdout)
+    assert score, out.stdout
+    import main
+    policy = main.load_policy(str(model))      # holds each action for 3 steps, as trained
+    want = main.evaluate_policy(policy, 'MountainCar-v0', 150, 3_000_000)
+    assert float(score[1]) == round(want['mean'], 2)

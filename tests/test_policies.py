@@ -99,11 +99,12 @@ def test_env_defaults_apply_unless_the_flag_is_given():
     assert main.parse_flags(['ENV_ID=MountainCarContinuous-v0', 'STOP_RETURN=80'])['STOP_RETURN'] == 80.0
     assert main.parse_flags([])['STOP_RETURN'] == main.STOP_RETURN
     # the variants keep the actions and the stop rule they were measured with
-    for variant in ('POLICY=lstm', 'POLICY=cnn', 'ENV_ID=MountainCarContinuous-v0'):
+    for variant, repeat in (('POLICY=lstm', 4), ('POLICY=cnn', 4),
+                            ('ENV_ID=MountainCarContinuous-v0', 1)):
         config = main.parse_flags([variant])
-        assert config['ACTION_REPEAT'] == 1 and config['CONFIRM_EPISODES'] == 500
+        assert config['ACTION_REPEAT'] == repeat and config['CONFIRM_EPISODES'] == 500
     assert main.parse_flags(['POLICY=lstm'])['STOP_RETURN'] == -105.0
-    assert main.parse_flags(['POLICY=lstm', 'ACTION_REPEAT=4'])['ACTION_REPEAT'] == 4
+    assert main.parse_flags(['POLICY=cnn', 'ACTION_REPEAT=1'])['ACTION_REPEAT'] == 1
     with pytest.raises(main.UsageError, match='EVAL_GIVE_UP=True needs MountainCar-v0'):
         main.parse_flags(['ENV_ID=MountainCarContinuous-v0', 'EVAL_GIVE_UP=True'])
 
