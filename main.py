@@ -1264,8 +1264,8 @@ def train_policy(config, device, summary):
         print(f"Resuming from {config['MODEL_PATH']}: {trainer.episode:,} episodes, "
               f"{trainer.env_steps:,} steps")
     print(f"Training on {config['NUM_ENVS']} x {config['ENV_ID']} "
-          f"(training time limit {config['TRAIN_TIME_LIMIT']} steps), "
-          f"an update per {config['EPISODES_PER_UPDATE']} episodes"
+          f"(training time limit {config['TRAIN_TIME_LIMIT']} steps, each action held for "
+          f"{config['ACTION_REPEAT']} steps), an update per {config['EPISODES_PER_UPDATE']} episodes"
           + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
     started, steps_before = time.perf_counter(), trainer.env_steps
     with open_training_log(config, trainer) as log:
