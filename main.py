@@ -131,11 +131,11 @@ FLAGS = [name for name in globals() if name.isupper()]
 # confirming on 500 episodes, and keeps both. POLICY='cnn': each of its steps renders a frame
 # (~2.3 ms), so it trains for 20 minutes and evaluates on fewer episodes; at the MLP's learning
 # rates it collapsed onto one action within minutes; with these and each action held for 4
-# steps, it solved the task from the frames in 20 minutes (README: the CNN). POLICY='lstm': the
-# same collapse; with these (smaller steps, a bigger entropy bonus, twice the episodes an
-# update) and each action held for 4 steps it solved the task with the velocity hidden on 7
-# seeds of 7, in 37 s to 5 minutes (README: the LSTM). Both keep the stop rule they were first
-# measured with (-105, confirmed on 500 episodes).
+# steps, it solved the task from the frames within 20 minutes on 2 seeds of 2 (README: the
+# CNN). POLICY='lstm': the same collapse; with these (smaller steps, a bigger entropy bonus,
+# twice the episodes an update) and each action held for 4 steps it solved the task with the
+# velocity hidden on 7 seeds of 7, in 37 s to 5 minutes (README: the LSTM). Both keep the stop
+# rule they were first measured with (-105, confirmed on 500 episodes).
 EARLIER_STOP_RULE = {'STOP_RETURN': -105.0, 'CONFIRM_EPISODES': 500}
 VARIANT_DEFAULTS = {
     ('ENV_ID', 'MountainCarContinuous-v0'): {'ACTION_REPEAT': 1, 'CONFIRM_EPISODES': 500,
