@@ -1606,10 +1606,9 @@ class ActionRepeat(gym.Wrapper):
 
     ACTION_REPEAT (the article: a new action every step). MountainCar's car moves little in a
     step and good policies push the same way for dozens of steps, so holding each action for 4
-    loses little (a hand-written policy scores -119.3 choosing every step, -121.0 every 4th) and
-    turns an episode of ~110 steps into ~28 actions: a quarter of the forward passes and of the
-    rows an update learns from, and a return whose credit reaches back over a quarter of the
-    steps. It is frame skipping, as DQN's Atari agents acted on every 4th frame. The env itself
+    loses little (benchmarks/fixed_policies.py) and turns an episode of ~110 steps into ~28
+    actions: a quarter of the forward passes and of the rows an update learns from, and a
+    return whose credit reaches back over a quarter of the steps. It is frame skipping, as DQN's Atari agents acted on every 4th frame. The env itself
     is untouched: its time limit and reward count every env step, so a return is still the sum
     of the env's rewards (README: How it works, 11). film: a list that, when given, gets each
     env step's rendered frame (a video shows all of them).
@@ -1728,7 +1727,7 @@ class NumpyPolicyNetwork:
 
     A step's forward pass is a dozen operations on the 4 states of the 4 envs. PyTorch spends
     a fixed few microseconds on each (its dispatcher, nn.Module's call), numpy about one, so the
-    same math, with the sampling, costs ~33 us a call here against ~94 in torch
+    same math, with the sampling, costs about a third as much here as in torch
     (benchmarks/where_time_goes.py). The arrays are views of the network's own parameters and
     buffers: Adam updates them in place, so every update shows here at once. Its probabilities
     equal the network's up to float32 rounding (tests/test_policies.py), so a sampled action
@@ -2165,7 +2164,7 @@ def numpy_global_state():
 def env_state(env):
     """A MountainCar env's state (position, velocity), its time limit's step count, and the
     random generator its next reset draws from."""
-    limit = time_limit(env)
+    limit = wrapper(env, gym.wrappers.TimeLimit)   # None where TRAIN_TIME_LIMIT=None
     return {'state': torch.from_numpy(np.array(env.unwrapped.state, dtype=np.float64)),
             'elapsed_steps': None if limit is None else limit._elapsed_steps,
             'rng': env.unwrapped.np_random.bit_generator.state}
@@ -2175,13 +2174,8 @@ def restore_env_state(env, saved):
     env.reset()          # gymnasium steps an env only after a reset; then its state is put back
     env.unwrapped.state = saved['state'].numpy().copy()
     if saved['elapsed_steps'] is not None:
-        time_limit(env)._elapsed_steps = saved['elapsed_steps']
+        wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps = saved['elapsed_steps']
     env.unwrapped.np_random.bit_generator.state = saved['rng']
-
-
-def time_limit(env):
-    """The env's TimeLimit wrapper, or None (TRAIN_TIME_LIMIT=None)."""
-    return wrapper(env, gym.wrappers.TimeLimit)
 
 
 def wrapper(env, cls):
