@@ -16,12 +16,14 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from time_to_solve import int_list_arg, raw_steps_per_second, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
+# The defaults before session 9: a new action at every step, a stop at -105 confirmed on 500
+BEFORE_SESSION_9 = ['ACTION_REPEAT=1', 'STOP_RETURN=-105', 'CONFIRM_EPISODES=500']
 # The defaults of issue 7, before the Optuna study replaced the nine flags it tunes
-ISSUE_7 = ['NUM_ENVS=32', 'EPISODES_PER_UPDATE=16', 'UPDATE_STEPS=8192', 'GAMMA=0.995',
-           'LEARNING_RATE=1e-3', 'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01',
+ISSUE_7 = [*BEFORE_SESSION_9, 'NUM_ENVS=32', 'EPISODES_PER_UPDATE=16', 'UPDATE_STEPS=8192',
+           'GAMMA=0.995', 'LEARNING_RATE=1e-3', 'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01',
            'POLICY_AVERAGE=0.05', 'TRAIN_TIME_LIMIT=5000']
-BEFORE_ISSUE_7 = ['NUM_ENVS=32', 'EPISODES_PER_UPDATE=32', 'UPDATE_STEPS=None', 'GAMMA=0.999',
-                  'LEARNING_RATE=1e-3', 'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01',
+BEFORE_ISSUE_7 = ['ACTION_REPEAT=1', 'STOP_RETURN=-105', 'NUM_ENVS=32', 'EPISODES_PER_UPDATE=32',
+                  'UPDATE_STEPS=None', 'GAMMA=0.999', 'LEARNING_RATE=1e-3', 'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01',
                   'TRAIN_TIME_LIMIT=5000', 'BOOTSTRAP_CUT=False', 'SUCCESS_GUARD=False',
                   'POLICY_AVERAGE=1', 'CONFIRM_EPISODES=100', 'EVAL_GIVE_UP=False']
 VARIANTS = [
@@ -37,7 +39,7 @@ VARIANTS = [
     ('8 episodes per update, however many steps', ['UPDATE_STEPS=None']),
     ('batches without a success update pi too', ['SUCCESS_GUARD=False']),
     ('the trained weights evaluated and saved, not their average', ['POLICY_AVERAGE=1']),
-    ('confirmation on 100 episodes, not 500', ['CONFIRM_EPISODES=100']),
+    ('confirmation on 100 episodes, not 1,000', ['CONFIRM_EPISODES=100']),
     ('a stricter stop', ['STOP_RETURN=-104']),
     ('evaluations never given up (same learning, more time)', ['EVAL_GIVE_UP=False']),
     ('training time limit 200 (the standard env)', ['TRAIN_TIME_LIMIT=200']),
@@ -45,9 +47,17 @@ VARIANTS = [
     ('one episode per update, one env (the article)', ['EPISODES_PER_UPDATE=1', 'NUM_ENVS=1']),
     ('32 envs, 32 episodes or 16,384 steps per update',
      ['NUM_ENVS=32', 'EPISODES_PER_UPDATE=32', 'UPDATE_STEPS=16384']),
+    ('a new action at every step (the article)', ['ACTION_REPEAT=1']),
+    ("the defaults before session 9 (the study's flags)", BEFORE_SESSION_9),
     ('the defaults of issue 7', ISSUE_7),
     ('the defaults before issue 7', BEFORE_ISSUE_7),
 ]
+
+
+def row_line(name, flags, r):
+    first = f"{r['first_steps'] / 1e6:.2f}M" if r['first_steps'] else 'never'
+    return (f"| {name} | {' '.join(flags) or '-'} | {r['seed']} | {first} | {r['steps'] / 1e6:.2f}M | "
+            f"{r['seconds']:.0f} | {r['heldout_mean']:.1f} | {r['heldout_success']:.0%} |")
 
 
 def main_benchmark(argv):
@@ -59,13 +69,13 @@ def main_benchmark(argv):
         for seed in seeds:
             raw_rates.append(raw_steps_per_second())
             rows.append((name, flags, solve_one(seed, [*BUDGET, *flags, *extra])))
+            print(f"row done (raw env {raw_rates[-1]:,.0f} steps/s before it): "
+                  + row_line(*rows[-1]), flush=True)
     raw_rates.append(raw_steps_per_second())
     print("\n| change | flags | seed | steps to first eval >= -110 | steps at stop | seconds | held-out mean (1000 starts) | success |")
     print("|---|---|---|---|---|---|---|---|")
-    for name, flags, r in rows:
-        first = f"{r['first_steps'] / 1e6:.2f}M" if r['first_steps'] else 'never'
-        print(f"| {name} | {' '.join(flags) or '-'} | {r['seed']} | {first} | {r['steps'] / 1e6:.2f}M | "
-              f"{r['seconds']:.0f} | {r['heldout_mean']:.1f} | {r['heldout_success']:.0%} |")
+    for row in rows:
+        print(row_line(*row))
     print(f"raw env, random actions: median {statistics.median(raw_rates):,.0f} steps/s (range "
           f"{min(raw_rates):,.0f} .. {max(raw_rates):,.0f}, one run before each row and one after)")
 
