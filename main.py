@@ -49,8 +49,8 @@ from torch.distributions import Categorical, Independent, Normal
 
 # The article's flags. Where a default differs from the article's: SAVE_VIDEO (article: False)
 # so that a run shows its car; RENDER_MODE (article: 'rgb_array', which showed nothing); the
-# episodes are a cap (article: 1,000, the length of a run; ours stops at STOP_RETURN); 20 trials
-# (article: 100) of 2 x 1.5M env steps each, as a study of 100 would take hours here;
+# episodes are a cap (article: 1,000, the length of a run; ours stops at STOP_RETURN); 40 trials
+# (article: 100) of 2 x 500k env steps each, about 6 minutes with two workers here;
 # GAMMA (article: 0.99, which sees ~100 steps ahead, while early episodes last thousands) and
 # LEARNING_RATE (article: 1e-3) are the Optuna study's.
 TRAIN = True                  # True: train a policy; False: load MODEL_PATH and evaluate it
@@ -59,9 +59,9 @@ SAVE_MODEL = True             # True: write the checkpoint to MODEL_PATH during 
 SAVE_VIDEO = True             # True: record one greedy episode of the trained car to VIDEO_PATH
 RENDER_MODE = None            # None: no window; 'human': show greedy episodes in a window
 TRAINING_EPISODES = 100_000   # most training episodes in a run (the run usually stops sooner)
-FINETUNE_TRIALS = 20          # trials of the study, counted across all its workers
-GAMMA = 0.9964                # discount factor gamma in G_t = r_t + gamma * G_{t+1}
-LEARNING_RATE = 1.26e-3       # Adam learning rate of the policy network
+FINETUNE_TRIALS = 40          # trials of the study, counted across all its workers
+GAMMA = 0.998                 # discount factor gamma in G_t = r_t + gamma * G_{t+1}
+LEARNING_RATE = 1.06e-3       # Adam learning rate of the policy network
 
 # What a real run needs. Paths are relative to the working directory, as for any command-line
 # tool (the article's were relative to main.py's folder, and its params file model/params.pkl).
@@ -88,19 +88,19 @@ EVAL_GIVE_UP = True           # True: an evaluation ends once it can no longer p
 
 # What makes REINFORCE work on MountainCar (each is measured in README.md). The values of the
 # flags that the Optuna study tunes (Optimizer.SEARCH_SPACE) are its best trial's, rounded.
-TRAIN_TIME_LIMIT = 10_000     # steps before a training episode is cut off; None: never (article)
-ACTION_REPEAT = 4             # each action is held for this many env steps; 1: a new one every step
+TRAIN_TIME_LIMIT = 5_000      # steps before a training episode is cut off; None: never (article)
+ACTION_REPEAT = 8             # each action is held for this many env steps; 1: a new one every step
 BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of the cut; False: 0
-NUM_ENVS = 4                  # environments stepped side by side, one batched forward pass
-EPISODES_PER_UPDATE = 8       # update once this many episodes have finished (the article: 1) ...
-UPDATE_STEPS = 1024           # ... or once the finished ones hold this many env steps; None: no cap
+NUM_ENVS = 8                  # environments stepped side by side, one batched forward pass
+EPISODES_PER_UPDATE = 4       # update once this many episodes have finished (the article: 1) ...
+UPDATE_STEPS = 512            # ... or once the finished ones hold this many env steps; None: no cap
 MAX_LAG = None                # learn only from steps sampled <= this many updates ago; None: all
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
-VALUE_LEARNING_RATE = 1.15e-3  # Adam learning rate of the value network
+VALUE_LEARNING_RATE = 9.82e-4  # Adam learning rate of the value network
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
 NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0, std 1
-ENTROPY_COEF = 0.0074         # weight of the entropy bonus that keeps the policy exploring
-POLICY_AVERAGE = 0.61         # evaluate and save avg <- avg + this * (theta - avg); 1: theta itself
+ENTROPY_COEF = 0.0483         # weight of the entropy bonus that keeps the policy exploring
+POLICY_AVERAGE = 0.0821       # evaluate and save avg <- avg + this * (theta - avg); 1: theta itself
 SUCCESS_GUARD = True          # True: a batch where no episode reached the goal trains only H(pi)
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
 HIDDEN_DIM = 128              # units in each hidden layer (the article: 128)
@@ -111,7 +111,7 @@ INIT_STD = 1.0                # Gaussian policy (continuous actions): sigma befo
 # The Optuna study (FINETUNE=True)
 STORAGE = 'model/study.log'   # a path ending in .log: a journal file; or postgresql://user:pw@host/db
 STUDY_NAME = 'reinforce'      # the study's name in STORAGE (a rerun continues it)
-FINETUNE_STEPS = 1_500_000    # env steps of training for each seed of a trial (all of them run)
+FINETUNE_STEPS = 500_000      # env steps of training for each seed of a trial (all of them run)
 FINETUNE_SEEDS = 2            # training seeds per trial; its score is the mean over them
 FINETUNE_SEED = 100           # the trials' first training seed (apart from the SEED=0..4 we compare on)
 HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker: run it again
@@ -125,25 +125,34 @@ TEST_SEED = 2_000_000         # the final evaluation of a run
 FLAGS = [name for name in globals() if name.isupper()]
 
 # The flags above are for the feed-forward policy on MountainCar-v0. For another ENV_ID or POLICY
-# these replace them, unless given on the command line. MountainCarContinuous-v0 (the Gaussian
-# policy): its rewards are not all -1, so an evaluation cannot give up early; its best policies
-# score ~94, so stop at 93 (threshold 90); it was measured choosing an action every step and
-# confirming on 500 episodes, and keeps both. POLICY='cnn': each of its steps renders a frame
-# (~2.3 ms), so it trains for 20 minutes and evaluates on fewer episodes; at the MLP's learning
-# rates it collapsed onto one action within minutes; with these and each action held for 4
-# steps, it solved the task from the frames within 20 minutes on 2 seeds of 2 (README: the
-# CNN). POLICY='lstm': the same collapse; with these (smaller steps, a bigger entropy bonus,
-# twice the episodes an update) and each action held for 4 steps it solved the task with the
-# velocity hidden on 7 seeds of 7, in 37 s to 5 minutes (README: the LSTM). Both keep the stop
-# rule they were first measured with (-105, confirmed on 500 episodes).
+# these replace them, unless given on the command line. Each variant keeps the flags it was
+# measured with: the first Optuna study's (session 3; FIRST_STUDY below), before the second one
+# tuned the feed-forward policy's own, and the changes of its line. MountainCarContinuous-v0
+# (the Gaussian policy): its rewards are not all -1, so an evaluation cannot give up early; its
+# best policies score ~94, so stop at 93 (threshold 90); it was measured choosing an action
+# every step and confirming on 500 episodes, and keeps both. POLICY='cnn': each of its steps
+# renders a frame (~2.3 ms), so it trains for 20 minutes and evaluates on fewer episodes; at the
+# MLP's learning rates it collapsed onto one action within minutes; with these and each action
+# held for 4 steps, it solved the task from the frames within 20 minutes on 2 seeds of 2
+# (README: the CNN). POLICY='lstm': the same collapse; with these (smaller steps, a bigger
+# entropy bonus, twice the episodes an update) and each action held for 4 steps it solved the
+# task with the velocity hidden on 7 seeds of 7, in 37 s to 5 minutes (README: the LSTM). Both
+# keep the stop rule they were first measured with (-105, confirmed on 500 episodes).
+FIRST_STUDY = {'GAMMA': 0.9964, 'LEARNING_RATE': 1.26e-3, 'VALUE_LEARNING_RATE': 1.15e-3,
+               'ENTROPY_COEF': 0.0074, 'POLICY_AVERAGE': 0.61, 'NUM_ENVS': 4,
+               'EPISODES_PER_UPDATE': 8, 'UPDATE_STEPS': 1024, 'TRAIN_TIME_LIMIT': 10_000,
+               'ACTION_REPEAT': 4}
 EARLIER_STOP_RULE = {'STOP_RETURN': -105.0, 'CONFIRM_EPISODES': 500}
 VARIANT_DEFAULTS = {
-    ('ENV_ID', 'MountainCarContinuous-v0'): {'ACTION_REPEAT': 1, 'CONFIRM_EPISODES': 500,
-                                             'STOP_RETURN': 93.0, 'EVAL_GIVE_UP': False},
-    ('POLICY', 'lstm'): {**EARLIER_STOP_RULE, 'MAX_TRAIN_SECONDS': 1200.0, 'LEARNING_RATE': 6e-4,
-                         'ENTROPY_COEF': 0.02, 'EPISODES_PER_UPDATE': 16, 'UPDATE_STEPS': 4096},
-    ('POLICY', 'cnn'): {**EARLIER_STOP_RULE, 'MAX_TRAIN_SECONDS': 1200.0, 'EVAL_EPISODES': 20,
-                        'LEARNING_RATE': 2.5e-4, 'VALUE_LEARNING_RATE': 2.5e-4},
+    ('ENV_ID', 'MountainCarContinuous-v0'): {**FIRST_STUDY, 'ACTION_REPEAT': 1,
+                                             'CONFIRM_EPISODES': 500, 'STOP_RETURN': 93.0,
+                                             'EVAL_GIVE_UP': False},
+    ('POLICY', 'lstm'): {**FIRST_STUDY, **EARLIER_STOP_RULE, 'MAX_TRAIN_SECONDS': 1200.0,
+                         'LEARNING_RATE': 6e-4, 'ENTROPY_COEF': 0.02, 'EPISODES_PER_UPDATE': 16,
+                         'UPDATE_STEPS': 4096},
+    ('POLICY', 'cnn'): {**FIRST_STUDY, **EARLIER_STOP_RULE, 'MAX_TRAIN_SECONDS': 1200.0,
+                        'EVAL_EPISODES': 20, 'LEARNING_RATE': 2.5e-4,
+                        'VALUE_LEARNING_RATE': 2.5e-4},
 }
 ENV_IDS = ('MountainCar-v0', 'MountainCarContinuous-v0')
 
@@ -500,13 +509,13 @@ class REINFORCE:
         # discount is gamma^k: the returns look as far ahead in env steps whatever k is.
         self.gamma = config['GAMMA'] ** config['ACTION_REPEAT']
         # Each trainer builds its own Adam (the article passed one in, and Optuna's trials then
-        # shared one network and its optimizer's moments). foreach=True: each step of Adam's math
-        # is one call for all the weights, not one per tensor (the same numbers, a little sooner;
-        # on the CPU PyTorch's default is one per tensor).
+        # shared one network and its optimizer's moments). fused=True: Adam's math for a tensor
+        # in one pass, instead of a dozen calls (PyTorch's default on the CPU); an update of a
+        # few hundred steps costs about as much as these calls (README: Throughput).
         self.optimizer = optim.Adam(policy_network.parameters(), lr=config['LEARNING_RATE'],
-                                    foreach=True)
+                                    fused=True)
         self.value_optimizer = optim.Adam(value_network.parameters(),
-                                          lr=config['VALUE_LEARNING_RATE'], foreach=True)
+                                          lr=config['VALUE_LEARNING_RATE'], fused=True)
         # What chooses the actions during collection: the policy network, or for the MLP on the
         # CPU the same forward pass in numpy on the same weights, which picks the same actions
         # sooner (plumbing: NumpyPolicyNetwork; README: Throughput).
@@ -738,11 +747,9 @@ class REINFORCE:
         # theta <- theta - lr * Adam(grad loss): a step up the estimated policy gradient
         self.check_finite('policy loss', loss)
         self.optimizer.step()
-        self.check_finite('policy weights', self.policy_network)
         self.update_average_policy()
         if self.config['BASELINE']:
             self.value_optimizer.step()
-            self.check_finite('value weights', self.value_network)
         # The lag: how many updates older than this one the policy was that began each episode.
         lag = np.mean([self.updates - e.sampled_by[0] for e in episodes])
         self.updates += 1
@@ -804,14 +811,14 @@ class REINFORCE:
             average.lerp_(theta, self.config['POLICY_AVERAGE'])   # avg <- avg + w * (theta - avg)
 
     def check_finite(self, what, value):
-        """Stops the run before NaN or inf weights can reach an evaluation or the checkpoint."""
+        """Stops the run before NaN or inf losses or weights can reach the checkpoint."""
         if isinstance(value, nn.Module):
             finite = all(torch.isfinite(p).all() for p in value.parameters())
         else:
             finite = np.isfinite(value)
         if not finite:
             raise TrainingDiverged(
-                f"training diverged at env step {self.env_steps:,} (update {self.updates + 1}): "
+                f"training diverged at env step {self.env_steps:,}: "
                 f"the {what} became NaN or inf; a lower LEARNING_RATE or VALUE_LEARNING_RATE "
                 f"usually cures it (MODEL_PATH keeps the last good checkpoint)")
 
@@ -837,6 +844,10 @@ class REINFORCE:
         }
 
     def save_checkpoint(self, path):
+        # A finite loss can still give an inf gradient: the weights are checked here, before
+        # they could replace the last good checkpoint (a NaN loss stops the next update).
+        self.check_finite('policy weights', self.policy_network)
+        self.check_finite('value weights', self.value_network)
         atomic_write(path, lambda f: torch.save(self.checkpoint(), f))
 
     def load_checkpoint(self, path):
@@ -1085,8 +1096,9 @@ class Optimizer:
         'POLICY_AVERAGE': (0.01, 1.0),
         'NUM_ENVS': [4, 8, 16, 32],
         'EPISODES_PER_UPDATE': [1, 2, 4, 8, 16],
-        'UPDATE_STEPS': [1024, 2048, 4096, 8192, 16384],
+        'UPDATE_STEPS': [512, 1024, 2048, 4096, 8192],
         'TRAIN_TIME_LIMIT': [2000, 5000, 10000],
+        'ACTION_REPEAT': [1, 2, 4, 8],
     }
     # The pruner stops a trial whose evaluation is below the median of the earlier trials'
     # evaluations at the same step. Median rather than successive halving: every trial has the
@@ -1605,11 +1617,11 @@ class ActionRepeat(gym.Wrapper):
     episode ends first), their rewards summed; info['env_steps'] says how many it took.
 
     ACTION_REPEAT (the article: a new action every step). MountainCar's car moves little in a
-    step and good policies push the same way for dozens of steps, so holding each action for 4
-    loses little (benchmarks/fixed_policies.py) and turns an episode of ~110 steps into ~28
-    actions: a quarter of the forward passes and of the rows an update learns from, and a
-    return whose credit reaches back over a quarter of the steps. It is frame skipping, as DQN's Atari agents acted on every 4th frame. The env itself
-    is untouched: its time limit and reward count every env step, so a return is still the sum
+    step and good policies push the same way for dozens of steps, so holding each action for 8
+    loses little (benchmarks/fixed_policies.py) and turns an episode of ~105 steps into ~14
+    actions: an eighth of the forward passes and of the rows an update learns from, and a
+    return whose credit reaches back over an eighth of the steps. It is frame skipping, as
+    DQN's Atari agents acted on every 4th frame. The env itself is untouched: its time limit and reward count every env step, so a return is still the sum
     of the env's rewards (README: How it works, 11). film: a list that, when given, gets each
     env step's rendered frame (a video shows all of them).
     """
@@ -1725,7 +1737,7 @@ def collection_actor(policy_network, device):
 class NumpyPolicyNetwork:
     """PolicyNetwork.sample, the forward pass written in numpy, for collection on the CPU.
 
-    A step's forward pass is a dozen operations on the 4 states of the 4 envs. PyTorch spends
+    A step's forward pass is a dozen operations on the states of a few envs. PyTorch spends
     a fixed few microseconds on each (its dispatcher, nn.Module's call), numpy about one, so the
     same math, with the sampling, costs about a third as much here as in torch
     (benchmarks/where_time_goes.py). The arrays are views of the network's own parameters and

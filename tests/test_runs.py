@@ -80,8 +80,9 @@ def test_an_update_waits_for_its_episodes_or_for_update_steps(tiny):
 
 def test_each_step_records_the_policy_that_chose_it(tiny):
     trainer = main.build_trainer(main.parse_flags(tiny), torch.device('cpu'))
-    assert trainer.collect_episodes(100, max_env_steps=400) == []   # 100 steps of each env,
-    actions = 100 // trainer.config['ACTION_REPEAT']                # 25 actions of 4 steps
+    n_envs = len(trainer.envs)
+    assert trainer.collect_episodes(100, max_env_steps=96 * n_envs) == []   # 96 steps of each env,
+    actions = 96 // trainer.config['ACTION_REPEAT']                         # 12 actions of 8 steps
     trainer.updates = 1                                             # as if pi had been updated
     begun_before = [e for e in trainer.collect_episodes(4) if e.sampled_by[0] == 0]
     assert len(begun_before) == 4
@@ -412,6 +413,19 @@ def test_a_diverging_run_stops_with_one_line_and_keeps_a_finite_checkpoint(tiny,
     checkpoint = torch.load(model, weights_only=True)
     assert all(torch.isfinite(w).all() for w in checkpoint['model'].values())
     assert all(torch.isfinite(w).all() for w in checkpoint['training_model'].values())
+
+
+@pytest.mark.parametrize('network', ['policy_network', 'value_network'])
+def test_weights_that_became_inf_never_replace_the_last_checkpoint(tiny, tmp_path, network):
+    trainer = tiny_trainer(tiny)
+    path = tmp_path / 'm.pth'
+    trainer.save_checkpoint(path)
+    saved = path.read_bytes()
+    with torch.no_grad():
+        next(getattr(trainer, network).parameters())[0] = float('inf')   # a finite loss, an inf step
+    with pytest.raises(main.TrainingDiverged, match='weights became NaN or inf'):
+        trainer.save_checkpoint(path)
+    assert path.read_bytes() == saved
 
 
 @pytest.mark.parametrize('flag', ['MODEL_PATH', 'VIDEO_PATH'])
