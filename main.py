@@ -509,13 +509,13 @@ class REINFORCE:
         # discount is gamma^k: the returns look as far ahead in env steps whatever k is.
         self.gamma = config['GAMMA'] ** config['ACTION_REPEAT']
         # Each trainer builds its own Adam (the article passed one in, and Optuna's trials then
-        # shared one network and its optimizer's moments). fused=True: Adam's math for a tensor
-        # in one pass, instead of a dozen calls (PyTorch's default on the CPU); an update of a
-        # few hundred steps costs about as much as these calls (README: Throughput).
+        # shared one network and its optimizer's moments). foreach=True: each step of Adam's math
+        # is one call for all the weights, not one per tensor (the same numbers, a little sooner;
+        # on the CPU PyTorch's default is one per tensor).
         self.optimizer = optim.Adam(policy_network.parameters(), lr=config['LEARNING_RATE'],
-                                    fused=True)
+                                    foreach=True)
         self.value_optimizer = optim.Adam(value_network.parameters(),
-                                          lr=config['VALUE_LEARNING_RATE'], fused=True)
+                                          lr=config['VALUE_LEARNING_RATE'], foreach=True)
         # What chooses the actions during collection: the policy network, or for the MLP on the
         # CPU the same forward pass in numpy on the same weights, which picks the same actions
         # sooner (plumbing: NumpyPolicyNetwork; README: Throughput).
