@@ -516,10 +516,6 @@ class REINFORCE:
                                     foreach=True)
         self.value_optimizer = optim.Adam(value_network.parameters(),
                                           lr=config['VALUE_LEARNING_RATE'], foreach=True)
-        # What chooses the actions during collection: the policy network, or for the MLP on the
-        # CPU the same forward pass in numpy on the same weights, which picks the same actions
-        # sooner (plumbing: NumpyPolicyNetwork; README: Throughput).
-        self.actor = collection_actor(policy_network, device)
         self.continuous = isinstance(envs[0].action_space, gym.spaces.Box)
         self.episode = 0           # finished training episodes so far
         self.env_steps = 0         # training env steps so far
@@ -670,7 +666,7 @@ class REINFORCE:
     @torch.inference_mode()   # no autograd bookkeeping: cheaper than no_grad on a batch of a few
     def sample_actions(self, observations):
         """a_t ~ pi(.|s_t) for every env at once: one forward pass for all of them."""
-        return self.actor.sample(torch.from_numpy(observations).to(self.device), self.rng)
+        return self.policy_network.sample(torch.from_numpy(observations).to(self.device), self.rng)
 
     def collect_episodes(self, n_episodes, max_steps=None, max_env_steps=float('inf')):
         """Steps all envs in lockstep until n_episodes have finished, or fewer that hold
@@ -1724,49 +1720,6 @@ def build_trainer(config, device):
     envs = make_training_envs(config)
     policy, value = build_networks(config, envs[0], device)
     return REINFORCE(envs, policy, value, config, device)
-
-
-def collection_actor(policy_network, device):
-    """What samples the training actions: NumpyPolicyNetwork for the feed-forward softmax policy
-    on the CPU, the policy network itself for every other network or device."""
-    if type(policy_network) is PolicyNetwork and device.type == 'cpu':
-        return NumpyPolicyNetwork(policy_network)
-    return policy_network
-
-
-class NumpyPolicyNetwork:
-    """PolicyNetwork.sample, the forward pass written in numpy, for collection on the CPU.
-
-    A step's forward pass is a dozen operations on the states of a few envs. PyTorch spends
-    a fixed few microseconds on each (its dispatcher, nn.Module's call), numpy about one, so the
-    same math, with the sampling, costs about a third as much here as in torch
-    (benchmarks/where_time_goes.py). The arrays are views of the network's own parameters and
-    buffers: Adam updates them in place, so every update shows here at once. Its probabilities
-    equal the network's up to float32 rounding (tests/test_policies.py), so a sampled action
-    could differ only where u falls within ~1e-7 of a cumulative probability."""
-
-    def __init__(self, network):
-        scale = network.scale
-        self.center, self.half_range, self.keep = (
-            t.detach().numpy() for t in (scale.center, scale.half_range, scale.keep))
-        self.layers = [(layer.weight.detach().numpy(), layer.bias.detach().numpy())
-                       for layer in (network.fc1, network.fc2, network.fc3)]
-
-    def probabilities(self, states):
-        """pi(.|s) = softmax(f(s; theta)) for a batch of states, as PolicyNetwork.forward."""
-        # Diverged weights give inf and NaN here silently, as in torch: check_finite stops the
-        # run at the next update with one line that names the cure.
-        with np.errstate(over='ignore', invalid='ignore'):
-            x = (states - self.center) / self.half_range * self.keep
-            (w1, b1), (w2, b2), (w3, b3) = self.layers
-            x = np.maximum(x @ w1.T + b1, 0)
-            x = np.maximum(x @ w2.T + b2, 0)
-            logits = x @ w3.T + b3
-            e = np.exp(logits - logits.max(axis=1, keepdims=True))   # softmax, safe from overflow
-            return e / e.sum(axis=1, keepdims=True)
-
-    def sample(self, x, rng):
-        return sample_categorical(self.probabilities(x.numpy()), rng)
 
 
 # The best greedy mean return there is over MountainCar-v0's starts, about -97.7 (the figure

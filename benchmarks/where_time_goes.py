@@ -2,14 +2,14 @@
 
     python benchmarks/where_time_goes.py [--rounds 15] [--steps 16000] [NAME=value ...]
 
-The collector is timed four ways, in alternating rounds in one process (so that the machine's
+The collector is timed three ways, in alternating rounds in one process (so that the machine's
 drift hits all of them alike), and the differences give each part's cost:
   full                 REINFORCE.collect_episodes as main.py runs it (default flags)
-  full, torch forward  the same with the policy network's own forward pass choosing the actions
-                       (main.py uses NumpyPolicyNetwork for the MLP on the CPU)
   no forward pass      the same with uniformly random actions instead of the policy's
   no forward, no record  and with nothing recorded
-The update is timed on a batch of 32 episodes of 5,000 steps, with 1 and 2 torch threads.
+The update is timed on a batch of 32 episodes of 5,000 steps, with 1 and 2 torch threads, and
+on a late batch of the flags (EPISODES_PER_UPDATE episodes of ~105 env steps), whose time is
+mostly what an update costs whatever its size.
 Times are wall-clock (CPU time would count a second thread's spinning), medians over the rounds.
 """
 import argparse
@@ -43,13 +43,11 @@ class RandomActionsNothingRecorded(RandomActions):
 def collector_costs(rounds, steps, flags):
     config = main.parse_flags(['SAVE_MODEL=False', *flags])
     trainers = {}
-    for name, cls in [('full', main.REINFORCE), ('full, torch forward', main.REINFORCE),
+    for name, cls in [('full', main.REINFORCE),
                       ('no forward pass', RandomActions),
                       ('no forward, no record', RandomActionsNothingRecorded)]:
         trainer = main.build_trainer(config, torch.device('cpu'))
         trainer.__class__ = cls
-        if name == 'full, torch forward':
-            trainer.actor = trainer.policy_network
         trainers[name] = trainer
     times = {name: [] for name in trainers}
     for _ in range(rounds):
@@ -78,6 +76,27 @@ def update_cost(threads, repeats=3):
     return statistics.median(seconds) / (32 * 5000) * 1e6
 
 
+def late_update_ms(threads, flags, repeats=200):
+    """ms per update on a late batch of the flags: EPISODES_PER_UPDATE episodes of ~105 env
+    steps (ACTION_REPEAT of them a row), where an update's fixed costs are most of it."""
+    config = main.parse_flags(['SAVE_MODEL=False', *flags])
+    trainer = main.build_trainer(config, torch.device('cpu'))
+    rng = np.random.default_rng(0)
+    rows = -(-105 // config['ACTION_REPEAT'])
+    episodes = [main.Episode(rng.uniform(-1, 0.5, (rows, 2)).astype(np.float32),
+                             rng.integers(0, 3, rows), -np.ones(rows, np.float32) * config['ACTION_REPEAT'],
+                             True, final_observation=np.zeros(2, np.float32),
+                             sampled_by=np.zeros(rows, np.int32), env_steps=105)
+                for _ in range(config['EPISODES_PER_UPDATE'])]
+    seconds = []
+    with main.torch_threads(threads):
+        for _ in range(repeats + 20):       # the first 20: warm-up
+            start = time.perf_counter()
+            trainer.update_policy(episodes)
+            seconds.append(time.perf_counter() - start)
+    return statistics.median(seconds[20:]) * 1e3, len(episodes), rows
+
+
 def main_benchmark():
     parser = argparse.ArgumentParser()
     parser.add_argument('--rounds', type=int, default=15)
@@ -91,9 +110,11 @@ def main_benchmark():
     print(f"  => forward pass and sampling {c['full'] - c['no forward pass']:5.2f}, "
           f"recording {c['no forward pass'] - c['no forward, no record']:5.2f}, "
           f"env.step and the loop {c['no forward, no record']:5.2f}")
-    print(f"  => the torch forward pass and sampling {c['full, torch forward'] - c['no forward pass']:5.2f}")
     for threads in (1, 2):
         print(f"update, us per batch step, THREADS={threads}: {update_cost(threads):5.2f}")
+    for threads in (1, 2):
+        ms, n, rows = late_update_ms(threads, args.flags)
+        print(f"update of a late batch ({n} episodes of {rows} rows), ms, THREADS={threads}: {ms:5.2f}")
 
 
 if __name__ == '__main__':

@@ -27,11 +27,13 @@ def test_time_to_solve_runs_and_writes_nothing_where_it_is_run(tmp_path):
 def test_where_time_goes_runs(tmp_path):
     out = run_benchmark('where_time_goes.py', ['--rounds', '1', '--steps', '800'], tmp_path)
     assert out.returncode == 0, out.stderr
-    parts = dict(re.findall(r'^  (full|full, torch forward|no forward pass|no forward, no record) +([\d.]+)$',
+    parts = dict(re.findall(r'^  (full|no forward pass|no forward, no record) +([\d.]+)$',
                             out.stdout, re.MULTILINE))
-    assert len(parts) == 4 and all(float(v) > 0 for v in parts.values()), out.stdout
+    assert len(parts) == 3 and all(float(v) > 0 for v in parts.values()), out.stdout
     assert len(re.findall(r'^update, us per batch step, THREADS=\d: +[\d.]+$', out.stdout,
                           re.MULTILINE)) == 2
+    assert len(re.findall(r'^update of a late batch \(4 episodes of 14 rows\), ms, THREADS=\d: +[\d.]+$',
+                          out.stdout, re.MULTILINE)) == 2
     assert list(tmp_path.iterdir()) == []
 
 
@@ -54,18 +56,6 @@ def test_lstm_onednn_runs(tmp_path):
                        r'off +([\d.]+): x[\d.]+$', out.stdout, re.MULTILINE)
     assert collection and update, out.stdout
     assert all(float(x) > 0 for x in (*collection.groups(), *update.groups()))
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_actor_speed_runs_both_ways_to_the_same_steps(tmp_path):
-    out = run_benchmark('actor_speed.py', ['--pairs', '1', *TINY, 'TRAINING_EPISODES=100000',
-                                           'MAX_ENV_STEPS=4000'], tmp_path)
-    assert out.returncode == 0, out.stderr
-    found = re.findall(r'^pair 1, (numpy|torch) forward: ([\d,]+) env steps, [\d.]+ s of training, '
-                       r'last evaluation (-[\d.]+)$', out.stdout, re.MULTILINE)
-    runs = {way: (steps, last_eval) for way, steps, last_eval in found}
-    assert len(runs) == 2 and runs['numpy'] == runs['torch'], out.stdout
-    assert re.search(r'^numpy / torch, median of 1 pairs: [\d.]+ \([\d.]+\)$', out.stdout, re.MULTILINE)
     assert list(tmp_path.iterdir()) == []
 
 

@@ -245,7 +245,7 @@ class FixedPolicy(torch.nn.Module):
 def test_sampled_actions_follow_the_policy(probs):
     n = 60_000
     trainer = main.build_trainer(main.parse_flags(['NUM_ENVS=1']), torch.device('cpu'))
-    trainer.policy_network = trainer.actor = FixedPolicy(probs)
+    trainer.policy_network = FixedPolicy(probs)
     states = np.zeros((n, 2), dtype=np.float32)
     states[:, 0] = np.arange(n) % len(probs)
     actions = trainer.sample_actions(states)
@@ -260,7 +260,7 @@ def test_sampled_actions_follow_the_policy(probs):
 def test_sampled_actions_stay_in_range_when_probabilities_sum_short_of_one():
     # softmax in float32 can sum to 0.99999994; a draw u above the sum must still give an action
     trainer = main.build_trainer(main.parse_flags(['NUM_ENVS=1']), torch.device('cpu'))
-    trainer.policy_network = trainer.actor = FixedPolicy([[0.0, 0.0, 0.99]])
+    trainer.policy_network = FixedPolicy([[0.0, 0.0, 0.99]])
     actions = trainer.sample_actions(np.zeros((10_000, 2), dtype=np.float32))
     assert set(actions.tolist()) == {2}
 

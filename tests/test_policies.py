@@ -241,54 +241,10 @@ def test_cnn_defaults_and_refusals():
         main.parse_flags(['POLICY=cnn', 'HIDE_VELOCITY=True'])
     with pytest.raises(main.UsageError, match='RENDER_MODE=human'):
         main.parse_flags(['POLICY=cnn', 'RENDER_MODE=human'])
-
-
-def mountain_car_states(n, seed=0):
-    return np.random.default_rng(seed).uniform([-1.2, -0.07], [0.6, 0.07], (n, 2)).astype(np.float32)
-
-
-def probabilities_both_ways(trainer, states):
-    with torch.no_grad():
-        torch_probs = trainer.policy_network(torch.from_numpy(states)).numpy()
-    return trainer.actor.probabilities(states), torch_probs
-
-
-@pytest.mark.parametrize('flags', [[], ['HIDE_VELOCITY=True'], ['SCALE_OBS=False']],
-                         ids=['defaults', 'hidden-velocity', 'unscaled'])
-def test_the_numpy_actor_gives_the_networks_probabilities_through_updates_and_a_resume(
-        tiny, tmp_path, flags):
-    config = main.parse_flags([*tiny, *flags, f'MODEL_PATH={tmp_path}/m.pth'])
-    trainer = main.build_trainer(config, torch.device('cpu'))
-    assert isinstance(trainer.actor, main.NumpyPolicyNetwork)
-    states = mountain_car_states(500)
-    for _ in range(3):                     # Adam changes the weights in place: the views follow
-        trainer.update_policy(trainer.collect_episodes(4))
-        numpy_probs, torch_probs = probabilities_both_ways(trainer, states)
-        np.testing.assert_allclose(numpy_probs, torch_probs, atol=1e-6)
-    trainer.save_checkpoint(config['MODEL_PATH'])
-    resumed = main.build_trainer(config, torch.device('cpu'))
-    before, _ = probabilities_both_ways(resumed, states)
-    resumed.load_checkpoint(config['MODEL_PATH'])
-    numpy_probs, torch_probs = probabilities_both_ways(resumed, states)
-    np.testing.assert_allclose(numpy_probs, torch_probs, atol=1e-6)
-    np.testing.assert_allclose(numpy_probs, trainer.actor.probabilities(states), atol=1e-6)
-    assert np.abs(before - numpy_probs).max() > 1e-3   # the load did change what the actor computes
-
-
-def test_the_numpy_actor_collects_the_episodes_the_network_would(tiny):
-    def collect(use_torch):
-        trainer = main.build_trainer(main.parse_flags(tiny), torch.device('cpu'))
-        if use_torch:
-            trainer.actor = trainer.policy_network
-        episodes = trainer.collect_episodes(10 ** 9, max_env_steps=4000)
-        return np.concatenate([r.actions for r in trainer.recorders]
-                              + [e.actions for e in episodes])
-    assert np.array_equal(collect(use_torch=False), collect(use_torch=True))
-
-
-@pytest.mark.parametrize('flags, actor', [
-    (['POLICY=lstm'], main.RNNPolicyNetwork), (['POLICY=cnn'], main.CNNPolicyNetwork),
-    (['ENV_ID=MountainCarContinuous-v0'], main.ContinuousPolicyNetwork)], ids=['lstm', 'cnn', 'gaussian'])
-def test_the_other_networks_sample_their_own_actions(tiny, flags, actor):
-    trainer = main.build_trainer(main.parse_flags([*tiny, *flags, 'HIDDEN_DIM=8']), torch.device('cpu'))
-    assert type(trainer.actor) is actor and trainer.actor is trainer.policy_network
+    # the variants keep the flags they were measured with, not the second study's
+    for flags in (['POLICY=lstm'], ['POLICY=cnn'], ['ENV_ID=MountainCarContinuous-v0']):
+        config = main.parse_flags(flags)
+        assert config['GAMMA'] == main.FIRST_STUDY['GAMMA'] != main.GAMMA
+        assert config['NUM_ENVS'] == main.FIRST_STUDY['NUM_ENVS'] != main.NUM_ENVS
+    assert main.parse_flags(['POLICY=lstm'])['ACTION_REPEAT'] == 4
+    assert main.parse_flags(['ENV_ID=MountainCarContinuous-v0'])['ACTION_REPEAT'] == 1

@@ -66,7 +66,7 @@ def test_collector_counts_steps_and_respects_the_time_limit(tiny, repeat):
 
 def test_an_update_waits_for_its_episodes_or_for_update_steps(tiny):
     trainer = tiny_trainer(tiny)
-    trainer.policy_network = trainer.actor = PushWithVelocity()   # episodes of different lengths, all < 300
+    trainer.policy_network = PushWithVelocity()   # episodes of different lengths, all < 300
     trainer.observations = None
     assert len(trainer.collect_episodes(4)) >= 4
     # the first episode to finish holds > 1 step: the batch is full with it (and any that
