@@ -13,19 +13,23 @@ import statistics
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from time_to_solve import int_list_arg, raw_steps_per_second, solve_one  # noqa: E402
+from time_to_solve import int_list_arg, main, raw_steps_per_second, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
-# The defaults before session 9: a new action at every step, a stop at -105 confirmed on 500
-BEFORE_SESSION_9 = ['ACTION_REPEAT=1', 'STOP_RETURN=-105', 'CONFIRM_EPISODES=500']
+# The defaults of session 9: the first Optuna study's flags, each action held for 4 steps
+SESSION_9 = [f'{name}={value}' for name, value in main.FIRST_STUDY.items()]
+# The defaults before session 9: those acting at every step, a stop at -105 confirmed on 500
+BEFORE_SESSION_9 = [*SESSION_9, 'ACTION_REPEAT=1', 'STOP_RETURN=-105', 'CONFIRM_EPISODES=500']
 # The defaults of issue 7, before the Optuna study replaced the nine flags it tunes
-ISSUE_7 = [*BEFORE_SESSION_9, 'NUM_ENVS=32', 'EPISODES_PER_UPDATE=16', 'UPDATE_STEPS=8192',
-           'GAMMA=0.995', 'LEARNING_RATE=1e-3', 'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01',
-           'POLICY_AVERAGE=0.05', 'TRAIN_TIME_LIMIT=5000']
+ISSUE_7 = ['ACTION_REPEAT=1', 'STOP_RETURN=-105', 'CONFIRM_EPISODES=500', 'NUM_ENVS=32',
+           'EPISODES_PER_UPDATE=16', 'UPDATE_STEPS=8192', 'GAMMA=0.995', 'LEARNING_RATE=1e-3',
+           'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01', 'POLICY_AVERAGE=0.05',
+           'TRAIN_TIME_LIMIT=5000']
 BEFORE_ISSUE_7 = ['ACTION_REPEAT=1', 'STOP_RETURN=-105', 'NUM_ENVS=32', 'EPISODES_PER_UPDATE=32',
-                  'UPDATE_STEPS=None', 'GAMMA=0.999', 'LEARNING_RATE=1e-3', 'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01',
-                  'TRAIN_TIME_LIMIT=5000', 'BOOTSTRAP_CUT=False', 'SUCCESS_GUARD=False',
-                  'POLICY_AVERAGE=1', 'CONFIRM_EPISODES=100', 'EVAL_GIVE_UP=False']
+                  'UPDATE_STEPS=None', 'GAMMA=0.999', 'LEARNING_RATE=1e-3',
+                  'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01', 'TRAIN_TIME_LIMIT=5000',
+                  'BOOTSTRAP_CUT=False', 'SUCCESS_GUARD=False', 'POLICY_AVERAGE=1',
+                  'CONFIRM_EPISODES=100', 'EVAL_GIVE_UP=False']
 VARIANTS = [
     ('defaults', []),
     ('no baseline (so no bootstrap at a cut either)', ['BASELINE=False']),
@@ -36,7 +40,7 @@ VARIANTS = [
     ("the article's gamma", ['GAMMA=0.99']),
     ('gamma 0.999', ['GAMMA=0.999']),
     ("a cut episode's return ends with 0, not V(s_T)", ['BOOTSTRAP_CUT=False']),
-    ('8 episodes per update, however many steps', ['UPDATE_STEPS=None']),
+    ('4 episodes per update, however many steps', ['UPDATE_STEPS=None']),
     ('batches without a success update pi too', ['SUCCESS_GUARD=False']),
     ('the trained weights evaluated and saved, not their average', ['POLICY_AVERAGE=1']),
     ('confirmation on 100 episodes, not 1,000', ['CONFIRM_EPISODES=100']),
@@ -48,7 +52,10 @@ VARIANTS = [
     ('32 envs, 32 episodes or 16,384 steps per update',
      ['NUM_ENVS=32', 'EPISODES_PER_UPDATE=32', 'UPDATE_STEPS=16384']),
     ('a new action at every step (the article)', ['ACTION_REPEAT=1']),
-    ("the defaults before session 9 (the study's flags)", BEFORE_SESSION_9),
+    ('each action held for 2 steps', ['ACTION_REPEAT=2']),
+    ('each action held for 4 steps', ['ACTION_REPEAT=4']),
+    ("the defaults of session 9 (the first study's flags)", SESSION_9),
+    ('the defaults before session 9 (the same, acting at every step)', BEFORE_SESSION_9),
     ('the defaults of issue 7', ISSUE_7),
     ('the defaults before issue 7', BEFORE_ISSUE_7),
 ]
