@@ -1377,8 +1377,8 @@ def main(argv=None):
 
 
 # ==========================================================================================
-# Plumbing: flags, devices, envs, a numpy copy of the MLP's forward pass, files, signals,
-# the study's storage.
+# Plumbing: flags, devices, envs and the ActionRepeat wrapper, files, signals, the study's
+# storage.
 # Nothing below is reinforcement learning; a first read can stop here.
 # ==========================================================================================
 
