@@ -126,8 +126,8 @@ FLAGS = [name for name in globals() if name.isupper()]
 
 # The flags above are for the feed-forward policy on MountainCar-v0. For another ENV_ID or POLICY
 # these replace them, unless given on the command line. Each variant keeps the flags it was
-# measured with: the first Optuna study's (session 3; FIRST_STUDY below), before the second one
-# tuned the feed-forward policy's own, and the changes of its line. MountainCarContinuous-v0
+# measured with: the first Optuna study's (FIRST_STUDY below; the second study tuned the
+# feed-forward policy's flags above), changed where its entry says. MountainCarContinuous-v0
 # (the Gaussian policy): its rewards are not all -1, so an evaluation cannot give up early; its
 # best policies score ~94, so stop at 93 (threshold 90); it was measured choosing an action
 # every step and confirming on 500 episodes, and keeps both. POLICY='cnn': each of its steps
@@ -1617,9 +1617,10 @@ class ActionRepeat(gym.Wrapper):
     loses little (benchmarks/fixed_policies.py) and turns an episode of ~105 steps into ~14
     actions: an eighth of the forward passes and of the rows an update learns from, and a
     return whose credit reaches back over an eighth of the steps. It is frame skipping, as
-    DQN's Atari agents acted on every 4th frame. The env itself is untouched: its time limit and reward count every env step, so a return is still the sum
-    of the env's rewards (README: How it works, 11). film: a list that, when given, gets each
-    env step's rendered frame (a video shows all of them).
+    DQN's Atari agents acted on every 4th frame. The env itself is untouched: its time limit
+    and reward count every env step, so a return is still the sum of the env's rewards (README:
+    How it works, 11). film: a list that, when given, gets each env step's rendered frame (a
+    video shows all of them).
     """
 
     def __init__(self, env, repeat):

@@ -58,22 +58,33 @@ def collector_costs(rounds, steps, flags):
     return {name: statistics.median(t) for name, t in times.items()}
 
 
-def update_cost(threads, repeats=3):
-    trainer = main.build_trainer(main.parse_flags([]), torch.device('cpu'))
+def random_episodes(n, rows, terminated, reward, env_steps):
+    """n episodes of `rows` steps each, with random states and actions and the same reward."""
     rng = np.random.default_rng(0)
-    episodes = [main.Episode(rng.uniform(-1, 0.5, (5000, 2)).astype(np.float32),
-                             rng.integers(0, 3, 5000), -np.ones(5000, np.float32), False,
-                             final_observation=np.zeros(2, np.float32),
-                             sampled_by=np.zeros(5000, np.int32), env_steps=5000)
-                for _ in range(32)]
+    return [main.Episode(rng.uniform(-1, 0.5, (rows, 2)).astype(np.float32),
+                         rng.integers(0, 3, rows), np.full(rows, reward, np.float32), terminated,
+                         final_observation=np.zeros(2, np.float32),
+                         sampled_by=np.zeros(rows, np.int32), env_steps=env_steps)
+            for _ in range(n)]
+
+
+def median_update_seconds(trainer, episodes, threads, repeats, warmup):
     seconds = []
     with main.torch_threads(threads):      # as REINFORCE.train runs an update
-        trainer.update_policy(episodes)    # warm-up
+        for _ in range(warmup):
+            trainer.update_policy(episodes)
         for _ in range(repeats):
             start = time.perf_counter()
             trainer.update_policy(episodes)
             seconds.append(time.perf_counter() - start)
-    return statistics.median(seconds) / (32 * 5000) * 1e6
+    return statistics.median(seconds)
+
+
+def update_cost(threads, repeats=3):
+    """us per row on a big batch: 32 episodes of 5,000 rows, all cut by the time limit."""
+    trainer = main.build_trainer(main.parse_flags([]), torch.device('cpu'))
+    episodes = random_episodes(32, 5000, False, -1.0, 5000)
+    return median_update_seconds(trainer, episodes, threads, repeats, warmup=1) / (32 * 5000) * 1e6
 
 
 def late_update_ms(threads, flags, repeats=200):
@@ -81,20 +92,11 @@ def late_update_ms(threads, flags, repeats=200):
     steps (ACTION_REPEAT of them a row), where an update's fixed costs are most of it."""
     config = main.parse_flags(['SAVE_MODEL=False', *flags])
     trainer = main.build_trainer(config, torch.device('cpu'))
-    rng = np.random.default_rng(0)
     rows = -(-105 // config['ACTION_REPEAT'])
-    episodes = [main.Episode(rng.uniform(-1, 0.5, (rows, 2)).astype(np.float32),
-                             rng.integers(0, 3, rows), -np.ones(rows, np.float32) * config['ACTION_REPEAT'],
-                             True, final_observation=np.zeros(2, np.float32),
-                             sampled_by=np.zeros(rows, np.int32), env_steps=105)
-                for _ in range(config['EPISODES_PER_UPDATE'])]
-    seconds = []
-    with main.torch_threads(threads):
-        for _ in range(repeats + 20):       # the first 20: warm-up
-            start = time.perf_counter()
-            trainer.update_policy(episodes)
-            seconds.append(time.perf_counter() - start)
-    return statistics.median(seconds[20:]) * 1e3, len(episodes), rows
+    episodes = random_episodes(config['EPISODES_PER_UPDATE'], rows, True,
+                               -float(config['ACTION_REPEAT']), 105)
+    ms = median_update_seconds(trainer, episodes, threads, repeats, warmup=20) * 1e3
+    return ms, len(episodes), rows
 
 
 def main_benchmark():
