@@ -81,7 +81,9 @@ EVAL_EPISODES = 100           # greedy episodes in each evaluation, on seeds nev
 # Budgets: training stops at whichever comes first
 MAX_ENV_STEPS = 20_000_000    # most environment steps of training
 MAX_TRAIN_SECONDS = 540.0     # most seconds of training, checked after each update (< 10 min)
-STOP_RETURN = -104.5          # stop once an evaluation averages at least this; None: never
+# The stop: the best there is over the held-out starts, each action held for 8 steps, is about
+# -98.6 (benchmarks/optimum.py); a confirmed -100 ends within a step or two of it (README).
+STOP_RETURN = -100.0          # stop once an evaluation averages at least this; None: never
 CONFIRM_EPISODES = 1000       # greedy episodes, on fresh seeds, that must confirm STOP_RETURN
 EVAL_INTERVAL = 50_000        # evaluate (and print a line) every this many env steps
 EVAL_GIVE_UP = True           # True: an evaluation ends once it can no longer pass (same verdict)
@@ -1724,7 +1726,8 @@ def build_trainer(config, device):
 
 
 # The best greedy mean return there is over MountainCar-v0's starts, about -97.7 (the figure
-# issue 7 quotes; main.py does not compute it): a curve's ceiling. None where we know of none.
+# issue 7 quotes; main.py does not compute it): a curve's ceiling, which an evaluation of 100
+# starts can pass when its starts are easy ones. None where we know of none.
 BEST_GREEDY_RETURN = {'MountainCar-v0': -97.7}
 
 
@@ -1835,7 +1838,8 @@ def draw_learning_curve(rows, path, env_id):
         top.axhline(threshold, color='C2', linestyle='--', label=f"the env's threshold ({threshold:g})")
     best = BEST_GREEDY_RETURN.get(env_id)
     if best is not None:
-        top.axhline(best, color='C3', linestyle=':', label=f"best achievable (about {best:g})")
+        top.axhline(best, color='C3', linestyle=':',
+                    label=f"best mean over all starts (about {best:g})")
     top.set_ylabel('greedy return')
     top.set_title(f'REINFORCE on {env_id}')
     top.legend(loc='upper left', fontsize=8)     # the corner a rising curve leaves empty

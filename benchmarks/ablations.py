@@ -3,7 +3,8 @@
     python benchmarks/ablations.py [SEEDS=0] [ROWS=0,1,...] [NAME=value ...]
 
 Every row is main.py's default configuration with the flags shown, on the same budget
-(MAX_ENV_STEPS=6M, MAX_TRAIN_SECONDS=300, unless overridden). It reports the env steps until
+(MAX_ENV_STEPS=6M, MAX_TRAIN_SECONDS=300, unless overridden). NAME=value arguments apply to
+every row, except where the row sets that flag itself. It reports the env steps until
 a periodic evaluation first met -110, where the run stopped, and the greedy mean return of
 the final model over 1,000 held-out starts (see time_to_solve.py), and the raw env's step rate
 measured before each row and after the last.
@@ -44,7 +45,7 @@ VARIANTS = [
     ('batches without a success update pi too', ['SUCCESS_GUARD=False']),
     ('the trained weights evaluated and saved, not their average', ['POLICY_AVERAGE=1']),
     ('confirmation on 100 episodes, not 1,000', ['CONFIRM_EPISODES=100']),
-    ('a stricter stop', ['STOP_RETURN=-104']),
+    ('a stop at -104', ['STOP_RETURN=-104']),
     ('evaluations never given up (same learning, more time)', ['EVAL_GIVE_UP=False']),
     ('training time limit 200 (the standard env)', ['TRAIN_TIME_LIMIT=200']),
     ('no training time limit (the article)', ['TRAIN_TIME_LIMIT=None']),
@@ -75,7 +76,8 @@ def main_benchmark(argv):
     for name, flags in (VARIANTS[i] for i in chosen):
         for seed in seeds:
             raw_rates.append(raw_steps_per_second())
-            rows.append((name, flags, solve_one(seed, [*BUDGET, *flags, *extra])))
+            # a row's own flags win over the command line's (e.g. its own STOP_RETURN)
+            rows.append((name, flags, solve_one(seed, [*BUDGET, *extra, *flags])))
             print(f"row done (raw env {raw_rates[-1]:,.0f} steps/s before it): "
                   + row_line(*rows[-1]), flush=True)
     raw_rates.append(raw_steps_per_second())

@@ -24,6 +24,9 @@ VARIANTS = {
     'average0.1': {'POLICY_AVERAGE': 0.1},         # a slower average of the weights
     'average0.03': {'POLICY_AVERAGE': 0.03},
     'batch16': {'EPISODES_PER_UPDATE': 16, 'UPDATE_STEPS': 2048},   # updates on twice the steps
+    'entropy0': {'ENTROPY_COEF': 0.0},             # no entropy bonus: a policy free to settle
+    'entropy0.01': {'ENTROPY_COEF': 0.01},
+    'entropy0-lr2': {'ENTROPY_COEF': 0.0, 'lr_factor': 2.0},
 }
 
 

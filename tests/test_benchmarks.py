@@ -72,3 +72,70 @@ def test_heldout_scores_a_checkpoint_as_it_was_trained(tmp_path):
     policy = main.load_policy(str(model))      # holds each action for 3 steps, as trained
     want = main.evaluate_policy(policy, 'MountainCar-v0', 150, 3_000_000)
     assert float(score[1]) == round(want['mean'], 2)
+
+
+def import_benchmark(name):
+    import importlib
+    import os
+    import sys
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                    'benchmarks'))
+    return importlib.import_module(name)
+
+
+def test_optimum_steps_cars_to_the_same_bits_as_gymnasium():
+    import gymnasium as gym
+    import numpy as np
+    optimum = import_benchmark('optimum')
+    env = gym.make('MountainCar-v0')
+    env.reset(seed=0)
+    car = env.unwrapped
+    rng = np.random.default_rng(0)
+    # anywhere on the track, at the left wall and at full speed included
+    starts = np.column_stack([rng.uniform(-1.25, 0.6, 3000), rng.uniform(-0.08, 0.08, 3000)])
+    starts[:100, 0] = car.min_position
+    actions = rng.integers(0, 3, len(starts))
+    position, velocity = optimum.car_step(car, starts[:, 0], starts[:, 1], actions)
+    for (p, v), a, p_next, v_next in zip(starts, actions, position, velocity):
+        car.state = np.array([p, v])
+        car.step(int(a))
+        assert (p_next, v_next) == tuple(car.state)
+
+
+def test_optimum_finds_sequences_that_reach_the_flag_and_beat_pushing_with_the_velocity():
+    optimum = import_benchmark('optimum')
+    fixed = import_benchmark('fixed_policies')
+    import main
+    push = fixed.PushWithVelocity(continuous=False)
+    push.action_repeat = 8
+    pushed = main.evaluate_policy(push, 'MountainCar-v0', 6, 3_000_000)['returns']
+    best = optimum.best_returns(6, repeat=8)
+    finer = optimum.best_returns(6, repeat=8, cell=(3e-4, 3e-5))
+    assert all(-200 < b for b in best)                  # every replay reached the flag
+    assert all(b >= p for b, p in zip(best, pushed))    # a policy is one of the sequences searched
+    assert sum(best) > sum(pushed)
+    assert list(best) == list(finer)
+
+
+def test_optimum_finds_nothing_where_the_flag_is_out_of_reach():
+    import gymnasium as gym
+    optimum = import_benchmark('optimum')
+    env = gym.make('MountainCar-v0')
+    env.reset(seed=3_000_000)
+    car = env.unwrapped
+    assert optimum.shortest_actions(car, car.state, repeat=8, limit=60) is None   # ~100 are needed
+    assert len(optimum.shortest_actions(car, car.state, repeat=8)) * 8 >= 83
+
+
+def test_optimum_compares_a_checkpoint_start_by_start(tmp_path):
+    model = tmp_path / 'm.pth'
+    trained = run_main([*TINY, 'ACTION_REPEAT=8', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    assert trained.returncode == 0, trained.stderr
+    out = run_benchmark('optimum.py', [str(model), '--episodes', '4'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    best = re.search(r'^MountainCar-v0, ACTION_REPEAT=8, .*: the best return on each of 4 held-out '
+                     r'starts, mean (-[\d.]+)', out.stdout, re.MULTILINE)
+    played = re.search(r'greedy mean return (-[\d.]+); it loses ([\d.]+) steps a start to the best.*'
+                       r'better than the best found on 0 ', out.stdout)
+    assert best and played, out.stdout
+    assert abs(float(best[1]) - float(played[1]) - float(played[2])) < 0.011   # printed to 0.01

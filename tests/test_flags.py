@@ -18,15 +18,15 @@ def test_defaults_are_the_flags_at_the_top_of_the_file():
 
 
 def test_values_are_typed_by_the_default():
-    config = main.parse_flags(['TRAIN=False', 'GAMMA=1', 'LEARNING_RATE=3e-4', 'NUM_ENVS=8',
-                               'MODEL_PATH=/tmp/x.pth', 'TRAIN_TIME_LIMIT=None', 'STOP_RETURN=-100',
+    config = main.parse_flags(['TRAIN=False', 'GAMMA=1', 'LEARNING_RATE=3e-4', 'NUM_ENVS=16',
+                               'MODEL_PATH=/tmp/x.pth', 'TRAIN_TIME_LIMIT=None', 'STOP_RETURN=-90',
                                'RENDER_MODE=human', 'MAX_ENV_STEPS=1_000', 'SAVE_VIDEO=false'])
     assert config['TRAIN'] is False and config['SAVE_VIDEO'] is False
     assert config['GAMMA'] == 1.0 and isinstance(config['GAMMA'], float)
     assert config['LEARNING_RATE'] == 3e-4
-    assert config['NUM_ENVS'] == 8 and isinstance(config['NUM_ENVS'], int)
+    assert config['NUM_ENVS'] == 16 and isinstance(config['NUM_ENVS'], int)
     assert config['MODEL_PATH'] == '/tmp/x.pth'
-    assert config['TRAIN_TIME_LIMIT'] is None and config['STOP_RETURN'] == -100.0
+    assert config['TRAIN_TIME_LIMIT'] is None and config['STOP_RETURN'] == -90.0
     assert config['RENDER_MODE'] == 'human' and config['MAX_ENV_STEPS'] == 1000
     assert main.parse_flags(['RENDER_MODE=None', 'TRAIN_TIME_LIMIT=200'])['TRAIN_TIME_LIMIT'] == 200
 
