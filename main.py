@@ -8,7 +8,7 @@ Run:   python main.py                      (train, evaluate, save model/model.pt
 
 With the default flags a laptop CPU teaches the car to cross the mountain by the Gym criterion
 (a greedy mean return >= -110 on the standard 200-step env) in about five seconds, and a run
-stops once a stricter mark is confirmed, in under half a minute. The file follows
+stops once a stricter mark is confirmed, in about half a minute. The file follows
 the article's sections in order; every place where it departs from the article's code says why,
 and README.md lists them all.
 """
