@@ -59,10 +59,17 @@ def test_lstm_onednn_runs(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_heldout_scores_a_checkpoint_as_it_was_trained(tmp_path):
+def tiny_checkpoint(tmp_path, action_repeat):
+    """The path of a model trained by a tiny run of main.py."""
     model = tmp_path / 'm.pth'
-    trained = run_main([*TINY, 'ACTION_REPEAT=3', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    trained = run_main([*TINY, f'ACTION_REPEAT={action_repeat}', f'MODEL_PATH={model}',
+                        'SAVE_VIDEO=False'], tmp_path)
     assert trained.returncode == 0, trained.stderr
+    return model
+
+
+def test_heldout_scores_a_checkpoint_as_it_was_trained(tmp_path):
+    model = tiny_checkpoint(tmp_path, action_repeat=3)
     out = run_benchmark('heldout.py', [str(model), '--episodes', '150'], tmp_path)
     assert out.returncode == 0, out.stderr
     score = re.search(r'\(PolicyNetwork on MountainCar-v0\): greedy mean return (-[\d.]+) \+- [\d.]+ '
@@ -117,20 +124,21 @@ def test_optimum_finds_sequences_that_reach_the_flag_and_beat_pushing_with_the_v
     assert list(best) == list(finer)
 
 
-def test_optimum_finds_nothing_where_the_flag_is_out_of_reach():
+def test_optimum_finds_nothing_shorter_than_what_it_found():
     import gymnasium as gym
     optimum = import_benchmark('optimum')
     env = gym.make('MountainCar-v0')
     env.reset(seed=3_000_000)
     car = env.unwrapped
-    assert optimum.shortest_actions(car, car.state, repeat=8, limit=60) is None   # ~100 are needed
-    assert len(optimum.shortest_actions(car, car.state, repeat=8)) * 8 >= 83
+    best = optimum.replay(3_000_000, optimum.shortest_actions(car, car.state, repeat=8), 8)
+    steps = int(-best)
+    assert 80 < steps < 200
+    assert optimum.shortest_actions(car, car.state, repeat=8, limit=steps) is not None
+    assert optimum.shortest_actions(car, car.state, repeat=8, limit=steps - 1) is None
 
 
 def test_optimum_compares_a_checkpoint_start_by_start(tmp_path):
-    model = tmp_path / 'm.pth'
-    trained = run_main([*TINY, 'ACTION_REPEAT=8', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
-    assert trained.returncode == 0, trained.stderr
+    model = tiny_checkpoint(tmp_path, action_repeat=8)
     out = run_benchmark('optimum.py', [str(model), '--episodes', '4'], tmp_path)
     assert out.returncode == 0, out.stderr
     best = re.search(r'^MountainCar-v0, ACTION_REPEAT=8, .*: the best return on each of 4 held-out '
