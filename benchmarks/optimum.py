@@ -80,9 +80,9 @@ def actions_to(history, car_index, parent, action):
     return actions[::-1]
 
 
-def replay(seed, actions, repeat):
-    """The return of the actions from the start of `seed` on gymnasium's env (-200 at most)."""
-    env = main.ActionRepeat(gym.make(ENV_ID), repeat)
+def replay(env, seed, actions):
+    """The return of the actions from the start of `seed` on env (an ActionRepeat of
+    gymnasium's, so -200 at most)."""
     env.reset(seed=seed)
     total = 0.0
     for a in actions:
@@ -90,18 +90,17 @@ def replay(seed, actions, repeat):
         total += reward
         if terminated or truncated:
             break
-    env.close()
     return total
 
 
 def best_returns(n_episodes, repeat, cell=CELL, first_seed=HELDOUT_SEED):
     """The best return found for each start (seeds first_seed, first_seed + 1, ...)."""
-    env = gym.make(ENV_ID)
+    env = main.ActionRepeat(gym.make(ENV_ID), repeat)
     returns = []
     for seed in range(first_seed, first_seed + n_episodes):
         env.reset(seed=seed)
         actions = shortest_actions(env.unwrapped, env.unwrapped.state, repeat, cell)
-        returns.append(-200.0 if actions is None else replay(seed, actions, repeat))
+        returns.append(-200.0 if actions is None else replay(env, seed, actions))
     env.close()
     return np.array(returns)
 

@@ -1,8 +1,18 @@
 """The benchmarks import main.py's internals, so a change there can break them unseen: the ones
 that the README's tables of time, steps and ablations come from run here on a tiny budget."""
+import os
 import re
+import sys
 
-from conftest import TINY, run_main
+import gymnasium as gym
+import numpy as np
+
+import main
+from conftest import ROOT, TINY, run_main
+
+sys.path.insert(0, os.path.join(ROOT, 'benchmarks'))   # the tests below call two benchmarks' functions
+import fixed_policies  # noqa: E402
+import optimum  # noqa: E402
 
 
 def run_benchmark(name, args, cwd):
@@ -75,25 +85,12 @@ def test_heldout_scores_a_checkpoint_as_it_was_trained(tmp_path):
     score = re.search(r'\(PolicyNetwork on MountainCar-v0\): greedy mean return (-[\d.]+) \+- [\d.]+ '
                       r'over 150 held-out starts, success ([\d.]+)%', out.stdout)
     assert score, out.stdout
-    import main
     policy = main.load_policy(str(model))      # holds each action for 3 steps, as trained
     want = main.evaluate_policy(policy, 'MountainCar-v0', 150, 3_000_000)
     assert float(score[1]) == round(want['mean'], 2)
 
 
-def import_benchmark(name):
-    import importlib
-    import os
-    import sys
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                                    'benchmarks'))
-    return importlib.import_module(name)
-
-
 def test_optimum_steps_cars_to_the_same_bits_as_gymnasium():
-    import gymnasium as gym
-    import numpy as np
-    optimum = import_benchmark('optimum')
     env = gym.make('MountainCar-v0')
     env.reset(seed=0)
     car = env.unwrapped
@@ -110,10 +107,7 @@ def test_optimum_steps_cars_to_the_same_bits_as_gymnasium():
 
 
 def test_optimum_finds_sequences_that_reach_the_flag_and_beat_pushing_with_the_velocity():
-    optimum = import_benchmark('optimum')
-    fixed = import_benchmark('fixed_policies')
-    import main
-    push = fixed.PushWithVelocity(continuous=False)
+    push = fixed_policies.PushWithVelocity(continuous=False)
     push.action_repeat = 8
     pushed = main.evaluate_policy(push, 'MountainCar-v0', 6, 3_000_000)['returns']
     best = optimum.best_returns(6, repeat=8)
@@ -125,12 +119,11 @@ def test_optimum_finds_sequences_that_reach_the_flag_and_beat_pushing_with_the_v
 
 
 def test_optimum_finds_nothing_shorter_than_what_it_found():
-    import gymnasium as gym
-    optimum = import_benchmark('optimum')
     env = gym.make('MountainCar-v0')
     env.reset(seed=3_000_000)
     car = env.unwrapped
-    best = optimum.replay(3_000_000, optimum.shortest_actions(car, car.state, repeat=8), 8)
+    actions = optimum.shortest_actions(car, car.state, repeat=8)
+    best = optimum.replay(main.ActionRepeat(gym.make('MountainCar-v0'), 8), 3_000_000, actions)
     steps = int(-best)
     assert 80 < steps < 200
     assert optimum.shortest_actions(car, car.state, repeat=8, limit=steps) is not None
