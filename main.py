@@ -68,6 +68,7 @@ LEARNING_RATE = 1.06e-3       # Adam learning rate of the policy network
 SEED = 0                      # seeds python, numpy, torch, the action sampler and the training envs
 DEVICE = 'auto'               # 'auto' (cpu; for POLICY='cnn', cuda if any), 'cpu', 'cuda', 'mps'
 THREADS = 2                   # CPU threads of PyTorch in an update (a run depends on it, as on SEED)
+VECTOR_ENV = True             # True: MountainCar-v0's cars as numpy arrays, all at once (same numbers)
 ENV_ID = 'MountainCar-v0'     # the Gymnasium environment
 MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=False and RESUME
 PARAMS_PATH = 'params.pkl'    # tuned hyperparameters: written by FINETUNE, read by LOAD_PARAMS
@@ -518,7 +519,7 @@ class REINFORCE:
                                     foreach=True)
         self.value_optimizer = optim.Adam(value_network.parameters(),
                                           lr=config['VALUE_LEARNING_RATE'], foreach=True)
-        self.continuous = isinstance(envs[0].action_space, gym.spaces.Box)
+        self.continuous = isinstance(envs.action_space, gym.spaces.Box)
         self.episode = 0           # finished training episodes so far
         self.env_steps = 0         # training env steps so far
         self.updates = 0           # policy updates so far
@@ -633,7 +634,7 @@ class REINFORCE:
         if not self.config['EVAL_GIVE_UP']:
             pass_mark = None
         return evaluate_policy(self.average_policy, self.config['ENV_ID'], n_episodes,
-                               first_seed, self.device, pass_mark)
+                               first_seed, self.device, pass_mark, vector=self.config['VECTOR_ENV'])
 
     def reached_stop_return(self, result):
         stop = self.config['STOP_RETURN']
@@ -656,13 +657,12 @@ class REINFORCE:
 
     def start_envs(self):
         seed = self.config['SEED']
-        self.observations = np.stack(
-            [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(self.envs)])
-        self.recorders = [self.new_recorder() for _ in self.envs]
+        self.observations = self.envs.reset([seed * 1000 + i for i in range(len(self.envs))])
+        self.recorders = [self.new_recorder() for _ in range(len(self.envs))]
         self.policy_network.start(len(self.envs))
 
     def new_recorder(self):
-        return EpisodeRecorder(self.envs[0].observation_space, self.continuous,
+        return EpisodeRecorder(self.envs.observation_space, self.continuous,
                                self.config['ACTION_REPEAT'])
 
     @torch.inference_mode()   # no autograd bookkeeping: cheaper than no_grad on a batch of a few
@@ -688,20 +688,21 @@ class REINFORCE:
         finished, finished_steps = [], 0
         while (len(finished) < n_episodes and (max_steps is None or finished_steps < max_steps)
                and self.env_steps < max_env_steps):
-            actions = self.sample_actions(self.observations).tolist()  # plain ints step faster
-            for i, (env, action, recorder) in enumerate(zip(self.envs, actions, self.recorders)):
-                # one step of the agent: ACTION_REPEAT env steps (see ActionRepeat)
-                next_observation, reward, terminated, truncated, info = env.step(action)
-                recorder.add(self.observations[i], action, reward, self.updates)
-                self.env_steps += info['env_steps']
+            actions = self.sample_actions(self.observations)
+            # one step of the agent in every env: ACTION_REPEAT env steps (see ActionRepeat)
+            next_observations, rewards, terminated, truncated, env_steps = self.envs.step(actions)
+            self.env_steps += int(env_steps.sum())
+            for i, (action, recorder) in enumerate(zip(actions.tolist(), self.recorders)):
+                recorder.add(self.observations[i], action, rewards[i], self.updates)
                 # The article ended episodes on `terminated` only; `truncated` ends them too.
-                if terminated or truncated:
-                    finished.append(recorder.finish(terminated, next_observation, info['env_steps']))
+                if terminated[i] or truncated[i]:
+                    finished.append(recorder.finish(bool(terminated[i]), next_observations[i].copy(),
+                                                    int(env_steps[i])))
                     finished_steps += finished[-1].env_steps
                     self.recorders[i] = self.new_recorder()
                     self.policy_network.forget(i)   # a recurrent policy's memory of env i
-                    next_observation, _ = env.reset()
-                self.observations[i] = next_observation
+                    next_observations[i] = self.envs.reset_one(i)
+            self.observations = next_observations
         return finished
 
     # --- the update --------------------------------------------------------------------------
@@ -833,7 +834,7 @@ class REINFORCE:
             'env_steps': self.env_steps,
             'updates': self.updates,
             'policy_class': type(self.policy_network).__name__,
-            'network': policy_args(self.config, self.envs[0])[1],
+            'network': policy_args(self.config, self.envs)[1],
             'config': plain_config(self.config),
             # what a resumed run needs to go on exactly as this one would have (see resume_state)
             'validation_episodes': self.validation_episodes,
@@ -977,43 +978,38 @@ def greedy_actions(policy_network, observations, device):
 
 
 def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu', pass_mark=None,
-                    progress=None):
+                    progress=None, vector=False):
     """Greedy returns of n_episodes episodes, on seeds first_seed, first_seed + 1, ...
 
-    The envs are the unmodified env (its 200-step limit and reward), stepped side by side.
+    The envs are the unmodified env (its 200-step limit and reward), stepped side by side:
+    gymnasium's own, or with vector=True (VECTOR_ENV) a MountainCarVector, the same numbers.
     With a pass_mark, it gives up as soon as the mean return can no longer reach it: every
     reward of MountainCar-v0 is -1, so a return so far is at least the final one, and once
     their mean is below pass_mark no remaining step can lift it back. An untrained policy's
     evaluation then ends after 111 steps instead of 200, with the same pass or fail.
     progress, a Progress, if given, counts the steps of the longest episode.
     """
-    envs = [make_env(env_id, policy_network.frames, policy_network.action_repeat)
-            for _ in range(n_episodes)]
-    observations = np.stack([env.reset(seed=first_seed + i)[0] for i, env in enumerate(envs)])
-    returns = [0.0] * n_episodes
-    reached_goal = [False] * n_episodes
-    running = list(range(n_episodes))     # the envs whose episode has not ended
+    envs = make_envs(n_episodes, env_id, policy_network.frames, policy_network.action_repeat, vector)
+    observations = envs.reset(range(first_seed, first_seed + n_episodes))
+    returns = np.zeros(n_episodes)
+    reached_goal = np.zeros(n_episodes, dtype=bool)
+    running = np.arange(n_episodes)     # the envs whose episode has not ended
     policy_network.start(n_episodes)
-    while running and (pass_mark is None or np.mean(returns) >= pass_mark):
+    while running.size and (pass_mark is None or returns.mean() >= pass_mark):
         # every env's row, so that a recurrent policy's memory rows stay those of its envs
-        actions = greedy_actions(policy_network, observations, device).tolist()
-        still_running = []
-        for i in running:
-            observations[i], reward, terminated, truncated, _ = envs[i].step(actions[i])
-            returns[i] += reward
-            if terminated or truncated:
-                reached_goal[i] = terminated
-            else:
-                still_running.append(i)
-        running = still_running
+        actions = greedy_actions(policy_network, observations, device)
+        observations[running], rewards, terminated, truncated, _ = envs.step(actions[running], running)
+        returns[running] += rewards
+        ended = terminated | truncated
+        reached_goal[running[ended]] = terminated[ended]
+        running = running[~ended]
         if progress is not None:
             progress.update(progress.done + policy_network.action_repeat)
-    for env in envs:
-        env.close()
+    envs.close()
     # complete=False: given up, and 'mean' is an upper bound of what the full evaluation scores
-    return {'mean': float(np.mean(returns)), 'std': float(np.std(returns)),
-            'success': float(np.mean(reached_goal)), 'returns': returns, 'first_seed': first_seed,
-            'complete': not running}
+    return {'mean': float(returns.mean()), 'std': float(returns.std()),
+            'success': float(reached_goal.mean()), 'returns': returns.tolist(),
+            'first_seed': first_seed, 'complete': not running.size}
 
 
 def reward_threshold(env_id):
@@ -1143,7 +1139,7 @@ class Optimizer:
                 trial.set_user_attr('failure', str(e))
                 raise
             finally:
-                close_envs(trainer.envs)
+                trainer.envs.close()
             # on CONFIRM_EPISODES validation seeds: the same ones for every trial
             scores.append(trainer.validate(config['CONFIRM_EPISODES'])['mean'])
         trial.set_user_attr('scores', scores)
@@ -1285,7 +1281,7 @@ def train_policy(config, device, summary):
     summary['train_seconds'] = time.perf_counter() - started
     summary['env_steps'] = trainer.env_steps
     summary['env_steps_this_run'] = trainer.env_steps - steps_before
-    close_envs(trainer.envs)
+    trainer.envs.close()
     if config['SAVE_MODEL']:
         print(f"Saved model to {config['MODEL_PATH']}")
     return trainer.average_policy.eval()
@@ -1663,6 +1659,147 @@ class FrameObservation(gym.ObservationWrapper):
         return 255 - (blocks // b ** 2).astype(np.uint8)
 
 
+def make_envs(n, env_id, frames=False, action_repeat=1, vector=False, **kwargs):
+    """n envs of env_id behind one interface (reset, step, reset_one): a MountainCarVector where
+    vector=True and it can stand in for env_id, else n gymnasium envs (GymnasiumEnvs).
+    kwargs go to gym.make: max_episode_steps (-1: no time limit), render_mode, ..."""
+    if vector and env_id == MountainCarVector.ENV_ID and not frames and not kwargs.get('render_mode'):
+        return MountainCarVector(n, kwargs.get('max_episode_steps'), action_repeat)
+    return GymnasiumEnvs([make_env(env_id, frames, action_repeat, **kwargs) for _ in range(n)])
+
+
+class GymnasiumEnvs:
+    """Gymnasium envs, stepped one after another: any env, its rendered frames included."""
+
+    def __init__(self, envs):
+        self.envs = envs
+        self.observation_space, self.action_space = envs[0].observation_space, envs[0].action_space
+
+    def __len__(self):
+        return len(self.envs)
+
+    def reset(self, seeds):
+        """Starts every env on its seed; returns their observations."""
+        return np.stack([env.reset(seed=seed)[0] for env, seed in zip(self.envs, seeds)])
+
+    def reset_one(self, i):
+        """Starts env i's next episode (its generator draws the start); returns its observation."""
+        return self.envs[i].reset()[0]
+
+    def step(self, actions, which=None):
+        """One step of the agent (ActionRepeat's env steps) in envs `which` (default: all), one
+        action each: their observations, rewards, terminated, truncated, and env steps taken."""
+        which = range(len(self.envs)) if which is None else which
+        # plain ints (or lists of floats) step gymnasium's envs faster than numpy scalars
+        steps = [self.envs[i].step(action) for i, action in zip(which, actions.tolist())]
+        observations, rewards, terminated, truncated, infos = zip(*steps)
+        return (np.stack(observations), np.array(rewards), np.array(terminated),
+                np.array(truncated), np.array([info['env_steps'] for info in infos]))
+
+    def state(self, i):
+        return env_state(self.envs[i])
+
+    def restore(self, i, saved):
+        restore_env_state(self.envs[i], saved)
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
+class MountainCarVector:
+    """VECTOR_ENV: MountainCar-v0's cars as numpy arrays, all stepped by one array operation:
+    gymnasium's own physics (MountainCarEnv.step, its constants read from it), the floats added
+    in its order so that every car lands on the bits gymnasium's env gives, with its time limit,
+    ActionRepeat's held actions and each car's own generator for its starts, seeded as gymnasium
+    seeds it (tests/test_runs.py checks all of it against gymnasium's envs). A run is the same to
+    the last bit either way, in a fraction of the time: each gymnasium step is a few Python calls
+    through its wrappers, and those calls, not the physics, were most of a training step
+    (README: Throughput). Gymnasium's CartPole has such a vector env of its own; MountainCar has
+    none. The rendered frames of POLICY='cnn' and the video need gymnasium's env."""
+    ENV_ID = 'MountainCar-v0'
+
+    def __init__(self, n, max_episode_steps=None, action_repeat=1):
+        self.car = gym.make(self.ENV_ID).unwrapped     # for its constants and spaces only
+        self.observation_space, self.action_space = self.car.observation_space, self.car.action_space
+        if max_episode_steps is None:
+            max_episode_steps = gym.spec(self.ENV_ID).max_episode_steps
+        self.time_limit = None if max_episode_steps == -1 else max_episode_steps
+        self.repeat = action_repeat
+        self.position, self.velocity = np.zeros(n), np.zeros(n)
+        self.elapsed_steps = np.zeros(n, dtype=np.int64)    # as gymnasium's TimeLimit counts them
+        self.rngs = [None] * n
+
+    def __len__(self):
+        return len(self.position)
+
+    def reset(self, seeds):
+        for i, seed in enumerate(seeds):
+            self.rngs[i] = gym.utils.seeding.np_random(seed)[0]   # as env.reset(seed=seed) seeds
+        return np.stack([self.reset_one(i) for i in range(len(self))])
+
+    def reset_one(self, i):
+        # MountainCarEnv.reset: at rest, somewhere in the valley
+        self.position[i], self.velocity[i] = self.rngs[i].uniform(low=-0.6, high=-0.4), 0.0
+        self.elapsed_steps[i] = 0
+        return self.observations([i])[0]
+
+    def observations(self, which):
+        return np.stack([self.position[which], self.velocity[which]], axis=1).astype(np.float32)
+
+    def step(self, actions, which=None):
+        which = np.arange(len(self)) if which is None else np.asarray(which)
+        actions = np.asarray(actions)
+        position, velocity = self.position[which], self.velocity[which]
+        elapsed = self.elapsed_steps[which]
+        running = np.ones(len(which), dtype=bool)      # cars whose episode has not ended
+        terminated, truncated = np.zeros_like(running), np.zeros_like(running)
+        env_steps = np.zeros(len(which), dtype=np.int64)
+        for _ in range(self.repeat):
+            moved_position, moved_velocity = car_step(self.car, position, velocity, actions)
+            position = np.where(running, moved_position, position)   # an ended car stays put
+            velocity = np.where(running, moved_velocity, velocity)
+            env_steps += running
+            elapsed += running
+            terminated |= running & self.at_goal(position, velocity)
+            if self.time_limit is not None:
+                truncated |= running & (elapsed >= self.time_limit)
+            running &= ~(terminated | truncated)
+            if not running.any():
+                break
+        self.position[which], self.velocity[which], self.elapsed_steps[which] = position, velocity, elapsed
+        # every env step's reward is -1
+        return self.observations(which), -env_steps.astype(np.float64), terminated, truncated, env_steps
+
+    def at_goal(self, position, velocity):
+        return (position >= self.car.goal_position) & (velocity >= self.car.goal_velocity)
+
+    def state(self, i):
+        """The dict env_state gives for a gymnasium env: a checkpoint holds the same either way."""
+        return {'state': torch.tensor([self.position[i], self.velocity[i]], dtype=torch.float64),
+                'elapsed_steps': None if self.time_limit is None else int(self.elapsed_steps[i]),
+                'rng': self.rngs[i].bit_generator.state}
+
+    def restore(self, i, saved):
+        self.position[i], self.velocity[i] = saved['state'].tolist()
+        self.elapsed_steps[i] = saved['elapsed_steps'] or 0
+        self.rngs[i] = np.random.Generator(np.random.PCG64())
+        self.rngs[i].bit_generator.state = saved['rng']
+
+    def close(self):
+        self.car.close()
+
+
+def car_step(car, position, velocity, action):
+    """MountainCarEnv.step for arrays of cars (car: the env, for its constants), its floats
+    added in the same order, so that a car lands on the same bits."""
+    velocity = velocity + ((action - 1) * car.force + np.cos(3 * position) * (-car.gravity))
+    velocity = np.clip(velocity, -car.max_speed, car.max_speed)
+    position = np.clip(position + velocity, car.min_position, car.max_position)
+    velocity = np.where((position == car.min_position) & (velocity < 0), 0.0, velocity)
+    return position, velocity
+
+
 def make_training_envs(config):
     # TRAIN_TIME_LIMIT replaces the 200-step limit during training only: within 200 steps a
     # random policy almost never reaches the flag, so nearly every return is -200 and there is
@@ -1670,15 +1807,9 @@ def make_training_envs(config):
     limit = config['TRAIN_TIME_LIMIT']
     # Gymnasium's passive env checker validates an env's API on its first steps, then only adds
     # a wrapper call to every step: off for the training envs (faster), on for evaluation.
-    return [make_env(config['ENV_ID'], frames=config['POLICY'] == 'cnn',
-                     action_repeat=config['ACTION_REPEAT'],
+    return make_envs(config['NUM_ENVS'], config['ENV_ID'], frames=config['POLICY'] == 'cnn',
+                     action_repeat=config['ACTION_REPEAT'], vector=config['VECTOR_ENV'],
                      max_episode_steps=-1 if limit is None else limit, disable_env_checker=True)
-            for _ in range(config['NUM_ENVS'])]
-
-
-def close_envs(envs):
-    for env in envs:
-        env.close()
 
 
 def action_dim(action_space):
@@ -1687,7 +1818,7 @@ def action_dim(action_space):
 
 def policy_args(config, env):
     """The policy network's class and the arguments that build it again from a checkpoint (the
-    observation bounds of the scaler are in its weights)."""
+    observation bounds of the scaler are in its weights). env: an env, or the training envs."""
     args = {'action_dim': action_dim(env.action_space), 'hidden_dim': config['HIDDEN_DIM']}
     if config['POLICY'] == 'cnn':
         return CNNPolicyNetwork, {'frame_shape': env.observation_space.shape, **args}
@@ -1721,7 +1852,7 @@ def build_trainer(config, device):
     # second spun on its core between calls (README: Throughput).
     torch.set_num_threads(1)
     envs = make_training_envs(config)
-    policy, value = build_networks(config, envs[0], device)
+    policy, value = build_networks(config, envs, device)
     return REINFORCE(envs, policy, value, config, device)
 
 
@@ -2101,7 +2232,7 @@ def resume_state(trainer):
     state = {'python': random.getstate(), 'numpy': numpy_global_state(), 'torch': torch.get_rng_state(),
              'actions': trainer.rng.bit_generator.state}
     if trainer.observations is not None and not trainer.policy_network.frames:
-        state['envs'] = [env_state(env) for env in trainer.envs]
+        state['envs'] = [trainer.envs.state(i) for i in range(len(trainer.envs))]
         state['episodes'] = [recorder_state(r) for r in trainer.recorders]
         state['observations'] = torch.from_numpy(trainer.observations.copy())
         memory = getattr(trainer.policy_network, 'memory', None)      # an LSTM's (h, c)
@@ -2118,8 +2249,8 @@ def restore_resume_state(trainer, state):
     trainer.rng.bit_generator.state = state['actions']
     if 'envs' not in state or 'sampled_by' not in state['episodes'][0]:
         return         # no envs saved (POLICY='cnn'), or an older main.py's: they start afresh
-    for env, saved in zip(trainer.envs, state['envs']):
-        restore_env_state(env, saved)
+    for i, saved in enumerate(state['envs']):
+        trainer.envs.restore(i, saved)
     trainer.recorders = [restore_recorder(saved, trainer) for saved in state['episodes']]
     trainer.observations = state['observations'].numpy().copy()
     if state['memory'] is not None:

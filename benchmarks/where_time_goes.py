@@ -37,7 +37,7 @@ class NothingRecorded(main.EpisodeRecorder):
 
 class RandomActionsNothingRecorded(RandomActions):
     def new_recorder(self):
-        return NothingRecorded(self.envs[0].observation_space, self.continuous)
+        return NothingRecorded(self.envs.observation_space, self.continuous)
 
 
 def collector_costs(rounds, steps, flags):

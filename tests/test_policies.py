@@ -77,7 +77,7 @@ def test_continuous_actions_are_recorded_as_sampled_and_clipped_for_the_env():
     assert actions.ndim == 2 and actions.shape[1] == 1
     assert np.abs(actions).max() > 1.5           # sigma 5: most samples fall outside [-1, 1]
     assert rewards[~np.isclose(rewards, 100, atol=1)].min() >= -0.1 - 1e-6  # charged on the clip
-    main.close_envs(trainer.envs)
+    trainer.envs.close()
 
 
 def test_a_continuous_run_end_to_end_and_its_checkpoint_evaluated_as_trained(tmp_path):

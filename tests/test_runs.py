@@ -20,7 +20,7 @@ def tiny_trainer(tiny, *extra):
     config = main.parse_flags([*tiny, *extra])
     trainer = main.build_trainer(config, torch.device('cpu'))
     trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'], 1e9, save_model=False, quiet=True)
-    main.close_envs(trainer.envs)
+    trainer.envs.close()
     return trainer
 
 
@@ -448,12 +448,12 @@ def interrupted_and_resumed(config, path, at_evaluation):
     with pytest.raises(KeyboardInterrupt):
         first.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'], 1e9, save_model=True,
                     quiet=True, on_evaluation=press_ctrl_c)
-    main.close_envs(first.envs)
+    first.envs.close()
     resumed = main.build_trainer({**config, 'RESUME': True}, torch.device('cpu'))
     resumed.load_checkpoint(path)
     assert resumed.env_steps == first.env_steps and 0 < resumed.env_steps
     resumed.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'], 1e9, save_model=False, quiet=True)
-    main.close_envs(resumed.envs)
+    resumed.envs.close()
     return resumed
 
 
