@@ -31,16 +31,6 @@ ENV_ID = 'MountainCar-v0'
 CELL = (1e-3, 1e-4)   # (position, velocity): a thousandth of each range, about
 
 
-def car_step(car, position, velocity, action):
-    """MountainCarEnv.step for arrays of cars (car: the env, for its constants), its floats
-    added in the same order, so that a car lands on the same bits."""
-    velocity = velocity + ((action - 1) * car.force + np.cos(3 * position) * (-car.gravity))
-    velocity = np.clip(velocity, -car.max_speed, car.max_speed)
-    position = np.clip(position + velocity, car.min_position, car.max_position)
-    velocity = np.where((position == car.min_position) & (velocity < 0), 0.0, velocity)
-    return position, velocity
-
-
 def one_per_cell(position, velocity, cell):
     """Indices of one car in each occupied (position, velocity) cell."""
     rows = np.floor(position / cell[0]).astype(np.int64)
@@ -61,7 +51,7 @@ def shortest_actions(car, start, repeat, cell=CELL, limit=200):
         for step in range(repeat):
             if decision * repeat + step >= limit:
                 return None
-            p, v = car_step(car, p, v, action)
+            p, v = main.car_step(car, p, v, action)
             arrived = (p >= car.goal_position) & (v >= car.goal_velocity)
             if arrived.any():
                 return actions_to(history, int(np.argmax(arrived)), parent, action)

@@ -90,22 +90,6 @@ def test_heldout_scores_a_checkpoint_as_it_was_trained(tmp_path):
     assert float(score[1]) == round(want['mean'], 2)
 
 
-def test_optimum_steps_cars_to_the_same_bits_as_gymnasium():
-    env = gym.make('MountainCar-v0')
-    env.reset(seed=0)
-    car = env.unwrapped
-    rng = np.random.default_rng(0)
-    # anywhere on the track, at the left wall and at full speed included
-    starts = np.column_stack([rng.uniform(-1.25, 0.6, 3000), rng.uniform(-0.08, 0.08, 3000)])
-    starts[:100, 0] = car.min_position
-    actions = rng.integers(0, 3, len(starts))
-    position, velocity = optimum.car_step(car, starts[:, 0], starts[:, 1], actions)
-    for (p, v), a, p_next, v_next in zip(starts, actions, position, velocity):
-        car.state = np.array([p, v])
-        car.step(int(a))
-        assert (p_next, v_next) == tuple(car.state)
-
-
 def test_optimum_finds_sequences_that_reach_the_flag_and_beat_pushing_with_the_velocity():
     push = fixed_policies.PushWithVelocity(continuous=False)
     push.action_repeat = 8

@@ -437,9 +437,10 @@ def test_an_unwritable_output_folder_is_refused_before_any_work(tiny, tmp_path, 
     assert sorted(os.listdir(tmp_path)) == ['a_file']
 
 
-def interrupted_and_resumed(config, path, at_evaluation):
+def interrupted_and_resumed(config, path, at_evaluation, resume_flags=None):
     """Trains until the at_evaluation-th evaluation, then Ctrl-C; resumes from the checkpoint
-    that the Ctrl-C saved in a new trainer, and trains it to the end."""
+    that the Ctrl-C saved in a new trainer (with resume_flags changed, if given), and trains it
+    to the end."""
     first = main.build_trainer(config, torch.device('cpu'))
 
     def press_ctrl_c(record):
@@ -449,7 +450,7 @@ def interrupted_and_resumed(config, path, at_evaluation):
         first.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'], 1e9, save_model=True,
                     quiet=True, on_evaluation=press_ctrl_c)
     first.envs.close()
-    resumed = main.build_trainer({**config, 'RESUME': True}, torch.device('cpu'))
+    resumed = main.build_trainer({**config, **(resume_flags or {}), 'RESUME': True}, torch.device('cpu'))
     resumed.load_checkpoint(path)
     assert resumed.env_steps == first.env_steps and 0 < resumed.env_steps
     resumed.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'], 1e9, save_model=False, quiet=True)
