@@ -7,8 +7,8 @@ Run:   python main.py                      (train, evaluate, save model/model.pt
        python main.py FINETUNE=True        (run or join the Optuna study, then train with its best)
 
 With the default flags a laptop CPU teaches the car to cross the mountain by the Gym criterion
-(a greedy mean return >= -110 on the standard 200-step env) in about five seconds, and a run
-stops once a stricter mark is confirmed, in about half a minute. The file follows
+(a greedy mean return >= -110 on the standard 200-step env) in a few seconds, and a run
+stops once a stricter mark is confirmed, in about a quarter of a minute. The file follows
 the article's sections in order; every place where it departs from the article's code says why,
 and README.md lists them all.
 """
@@ -689,14 +689,15 @@ class REINFORCE:
         while (len(finished) < n_episodes and (max_steps is None or finished_steps < max_steps)
                and self.env_steps < max_env_steps):
             actions = self.sample_actions(self.observations)
-            # one step of the agent in every env: ACTION_REPEAT env steps (see ActionRepeat)
+            # one step of the agent in every env, each action held for ACTION_REPEAT env steps
             next_observations, rewards, terminated, truncated, env_steps = self.envs.step(actions)
             self.env_steps += int(env_steps.sum())
             for i, (action, recorder) in enumerate(zip(actions.tolist(), self.recorders)):
                 recorder.add(self.observations[i], action, rewards[i], self.updates)
                 # The article ended episodes on `terminated` only; `truncated` ends them too.
                 if terminated[i] or truncated[i]:
-                    finished.append(recorder.finish(bool(terminated[i]), next_observations[i].copy(),
+                    final_observation = next_observations[i].copy()   # s_T; the row gets s_0 below
+                    finished.append(recorder.finish(bool(terminated[i]), final_observation,
                                                     int(env_steps[i])))
                     finished_steps += finished[-1].env_steps
                     self.recorders[i] = self.new_recorder()
@@ -1375,7 +1376,7 @@ def main(argv=None):
 
 
 # ==========================================================================================
-# Plumbing: flags, devices, envs and the ActionRepeat wrapper, files, signals, the study's
+# Plumbing: flags, devices, envs (the vector env, the ActionRepeat wrapper), files, signals, the study's
 # storage.
 # Nothing below is reinforcement learning; a first read can stop here.
 # ==========================================================================================
@@ -1712,10 +1713,10 @@ class MountainCarVector:
     gymnasium's own physics (MountainCarEnv.step, its constants read from it), the floats added
     in its order so that every car lands on the bits gymnasium's env gives, with its time limit,
     ActionRepeat's held actions and each car's own generator for its starts, seeded as gymnasium
-    seeds it (tests/test_runs.py checks all of it against gymnasium's envs). A run is the same to
-    the last bit either way, in a fraction of the time: each gymnasium step is a few Python calls
-    through its wrappers, and those calls, not the physics, were most of a training step
-    (README: Throughput). Gymnasium's CartPole has such a vector env of its own; MountainCar has
+    seeds it (tests/test_envs.py checks all of it against gymnasium's envs). A run is the same to
+    the last bit either way, and its collection takes a third of the time: each gymnasium step
+    is a few Python calls through its wrappers, and those calls, not the physics, were most of
+    a training step (README: Throughput). Gymnasium's CartPole has such a vector env of its own; MountainCar has
     none. The rendered frames of POLICY='cnn' and the video need gymnasium's env."""
     ENV_ID = 'MountainCar-v0'
 
@@ -1748,6 +1749,7 @@ class MountainCarVector:
         return np.stack([self.position[which], self.velocity[which]], axis=1).astype(np.float32)
 
     def step(self, actions, which=None):
+        """As GymnasiumEnvs.step: one step of the agent for cars `which` (default: all)."""
         which = np.arange(len(self)) if which is None else np.asarray(which)
         actions = np.asarray(actions)
         position, velocity = self.position[which], self.velocity[which]
@@ -1792,7 +1794,9 @@ class MountainCarVector:
 
 def car_step(car, position, velocity, action):
     """MountainCarEnv.step for arrays of cars (car: the env, for its constants), its floats
-    added in the same order, so that a car lands on the same bits."""
+    added in the same order, so that a car lands on the same bits. np.cos where gymnasium calls
+    math.cos: the same bits on this project's machine (tests/test_envs.py checks 3,000 states);
+    a platform whose numpy rounds a cosine otherwise fails that test."""
     velocity = velocity + ((action - 1) * car.force + np.cos(3 * position) * (-car.gravity))
     velocity = np.clip(velocity, -car.max_speed, car.max_speed)
     position = np.clip(position + velocity, car.min_position, car.max_position)

@@ -59,6 +59,7 @@ VARIANTS = [
     ('the defaults before session 9 (the same, acting at every step)', BEFORE_SESSION_9),
     ('the defaults of issue 7', ISSUE_7),
     ('the defaults before issue 7', BEFORE_ISSUE_7),
+    ("gymnasium's envs stepped one by one, not the vector env", ['VECTOR_ENV=False']),
 ]
 
 

@@ -4,7 +4,9 @@
                                     [--repeats 5]
 
 Each measurement runs in a fresh subprocess (so peak RSS is its own), one after another:
-  raw      gymnasium's MountainCar-v0 with random actions: the ceiling
+  raw      gymnasium's MountainCar-v0 with random actions: the ceiling (every "x raw" is of it)
+  vector   main.MountainCarVector (VECTOR_ENV) with random actions: its 8 cars, each action
+           held for 8 env steps, as the defaults step them: the ceiling of the default collection
   ours     main.py's training (collection and updates), default flags, --steps env steps
            (--repeats runs, each between two raw ones: see the ratio line)
   THREADS=1  the same with one thread in the update (collection always runs on one)
@@ -46,6 +48,23 @@ def worker_raw(steps, extra=(), seed=0):
     return {'steps': steps, 'seconds': time.perf_counter() - start}
 
 
+def worker_vector(steps, extra=(), seed=0):
+    import numpy as np
+    import main
+    envs = main.MountainCarVector(main.NUM_ENVS, main.TRAIN_TIME_LIMIT, main.ACTION_REPEAT)
+    envs.reset(range(len(envs)))
+    actions = np.random.default_rng(seed).integers(0, 3, (steps // len(envs) + 1, len(envs)))
+    done, start = 0, time.perf_counter()
+    for row in actions:
+        _, _, terminated, truncated, env_steps = envs.step(row)
+        done += int(env_steps.sum())
+        for i in np.flatnonzero(terminated | truncated):
+            envs.reset_one(i)
+        if done >= steps:
+            break
+    return {'steps': done, 'seconds': time.perf_counter() - start}
+
+
 def worker_ours(steps, extra=()):
     import torch
     import main
@@ -75,7 +94,7 @@ def worker_article(steps, extra=(), seed=0):
     return {'steps': done_steps, 'seconds': time.perf_counter() - start, 'episodes': len(rewards)}
 
 
-WORKERS = {'raw': worker_raw, 'ours': worker_ours, 'article': worker_article}
+WORKERS = {'raw': worker_raw, 'vector': worker_vector, 'ours': worker_ours, 'article': worker_article}
 
 
 def measure(kind, steps, extra=()):
@@ -121,6 +140,7 @@ def main_benchmark():
         one_thread_ratios.append(rate(one_thread_runs[-1]) / raw_rate)
     rows = [
         ('raw env, random actions', median_run(raws)),
+        ('vector env (VECTOR_ENV), 8 cars, random actions', measure('vector', args.steps)),
         (f'main.py training, {args.steps:,} steps', median_run(ours_runs)),
         (f'main.py training, THREADS=1, {args.steps:,} steps', median_run(one_thread_runs)),
         (f'main.py training, first {args.common_steps:,} steps', measure('ours', args.common_steps)),
@@ -145,7 +165,7 @@ def main_benchmark():
         values = sorted(values)
         print(f"{name} / raw env, {args.repeats} runs each between two raw ones: "
               + ', '.join(f'{r:.2f}x' for r in values) + f" (median {values[len(values) // 2]:.2f}x)")
-    ours_common, article_common = rate(rows[3][1]), rate(rows[4][1])
+    ours_common, article_common = rate(rows[4][1]), rate(rows[5][1])
     print(f"main.py / article on the same {args.common_steps:,} steps: {ours_common / article_common:.0f}x")
 
 

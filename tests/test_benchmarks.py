@@ -1,11 +1,12 @@
 """The benchmarks import main.py's internals, so a change there can break them unseen: the ones
 that the README's tables of time, steps and ablations come from run here on a tiny budget."""
+import json
 import os
 import re
 import sys
 
 import gymnasium as gym
-import numpy as np
+import pytest
 
 import main
 from conftest import ROOT, TINY, run_main
@@ -45,6 +46,14 @@ def test_where_time_goes_runs(tmp_path):
     assert len(re.findall(r'^update of a late batch \(4 episodes of 14 rows\), ms, THREADS=\d: +[\d.]+$',
                           out.stdout, re.MULTILINE)) == 2
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize('kind', ['raw', 'vector', 'ours'])
+def test_throughput_workers_count_their_steps(tmp_path, kind):
+    out = run_benchmark('throughput.py', ['--worker', kind, '--steps', '3000', '--', *TINY], tmp_path)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert 3000 <= result['steps'] < 3000 + 8 * 8 * 8 and result['seconds'] > 0
 
 
 def test_ablations_runs_a_row_and_measures_the_raw_env(tmp_path):
