@@ -50,7 +50,7 @@ from torch.distributions import Categorical, Independent, Normal
 # The article's flags. Where a default differs from the article's: SAVE_VIDEO (article: False)
 # so that a run shows its car; RENDER_MODE (article: 'rgb_array', which showed nothing); the
 # episodes are a cap (article: 1,000, the length of a run; ours stops at STOP_RETURN); 40 trials
-# (article: 100) of 2 x 500k env steps each, about 6 minutes with two workers here;
+# (article: 100) of 2 x 500k env steps each, about 2 minutes with two workers here;
 # GAMMA (article: 0.99, which sees ~100 steps ahead, while early episodes last thousands) and
 # LEARNING_RATE (article: 1e-3) are the Optuna study's.
 TRAIN = True                  # True: train a policy; False: load MODEL_PATH and evaluate it
