@@ -1716,8 +1716,9 @@ class MountainCarVector:
     seeds it (tests/test_envs.py checks all of it against gymnasium's envs). A run is the same to
     the last bit either way, and its collection takes a third of the time: each gymnasium step
     is a few Python calls through its wrappers, and those calls, not the physics, were most of
-    a training step (README: Throughput). Gymnasium's CartPole has such a vector env of its own; MountainCar has
-    none. The rendered frames of POLICY='cnn' and the video need gymnasium's env."""
+    a training step (README: Throughput). Gymnasium's CartPole has such a vector env of its
+    own; MountainCar has none. The rendered frames of POLICY='cnn' and the video need
+    gymnasium's env."""
     ENV_ID = 'MountainCar-v0'
 
     def __init__(self, n, max_episode_steps=None, action_repeat=1):
@@ -1758,12 +1759,12 @@ class MountainCarVector:
         terminated, truncated = np.zeros_like(running), np.zeros_like(running)
         env_steps = np.zeros(len(which), dtype=np.int64)
         for _ in range(self.repeat):
-            moved_position, moved_velocity = car_step(self.car, position, velocity, actions)
+            moved_position, moved_velocity, at_goal = car_step(self.car, position, velocity, actions)
             position = np.where(running, moved_position, position)   # an ended car stays put
             velocity = np.where(running, moved_velocity, velocity)
             env_steps += running
             elapsed += running
-            terminated |= running & self.at_goal(position, velocity)
+            terminated |= running & at_goal
             if self.time_limit is not None:
                 truncated |= running & (elapsed >= self.time_limit)
             running &= ~(terminated | truncated)
@@ -1772,9 +1773,6 @@ class MountainCarVector:
         self.position[which], self.velocity[which], self.elapsed_steps[which] = position, velocity, elapsed
         # every env step's reward is -1
         return self.observations(which), -env_steps.astype(np.float64), terminated, truncated, env_steps
-
-    def at_goal(self, position, velocity):
-        return (position >= self.car.goal_position) & (velocity >= self.car.goal_velocity)
 
     def state(self, i):
         """The dict env_state gives for a gymnasium env: a checkpoint holds the same either way."""
@@ -1793,15 +1791,16 @@ class MountainCarVector:
 
 
 def car_step(car, position, velocity, action):
-    """MountainCarEnv.step for arrays of cars (car: the env, for its constants), its floats
-    added in the same order, so that a car lands on the same bits. np.cos where gymnasium calls
-    math.cos: the same bits on this project's machine (tests/test_envs.py checks 3,000 states);
-    a platform whose numpy rounds a cosine otherwise fails that test."""
+    """MountainCarEnv.step for arrays of cars (car: the env, for its constants): the new
+    positions and velocities, and which cars reached the flag (gymnasium's `terminated`). Its
+    floats are added in the same order, so that a car lands on the same bits. np.cos where
+    gymnasium calls math.cos: the same bits on this project's machine (tests/test_envs.py checks
+    3,000 states); a platform whose numpy rounds a cosine otherwise fails that test."""
     velocity = velocity + ((action - 1) * car.force + np.cos(3 * position) * (-car.gravity))
     velocity = np.clip(velocity, -car.max_speed, car.max_speed)
     position = np.clip(position + velocity, car.min_position, car.max_position)
     velocity = np.where((position == car.min_position) & (velocity < 0), 0.0, velocity)
-    return position, velocity
+    return position, velocity, (position >= car.goal_position) & (velocity >= car.goal_velocity)
 
 
 def make_training_envs(config):

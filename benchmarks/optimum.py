@@ -51,8 +51,7 @@ def shortest_actions(car, start, repeat, cell=CELL, limit=200):
         for step in range(repeat):
             if decision * repeat + step >= limit:
                 return None
-            p, v = main.car_step(car, p, v, action)
-            arrived = (p >= car.goal_position) & (v >= car.goal_velocity)
+            p, v, arrived = main.car_step(car, p, v, action)
             if arrived.any():
                 return actions_to(history, int(np.argmax(arrived)), parent, action)
         keep = one_per_cell(p, v, cell)

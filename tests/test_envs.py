@@ -22,11 +22,12 @@ def test_car_step_lands_every_car_on_the_bits_of_gymnasiums_step():
     starts = np.column_stack([rng.uniform(-1.25, 0.6, 3000), rng.uniform(-0.08, 0.08, 3000)])
     starts[:100, 0] = car.min_position
     actions = rng.integers(0, 3, len(starts))
-    position, velocity = main.car_step(car, starts[:, 0], starts[:, 1], actions)
-    for (p, v), a, p_next, v_next in zip(starts, actions, position, velocity):
+    position, velocity, at_goal = main.car_step(car, starts[:, 0], starts[:, 1], actions)
+    for (p, v), a, p_next, v_next, arrived in zip(starts, actions, position, velocity, at_goal):
         car.state = np.array([p, v])
-        car.step(int(a))
-        assert (p_next, v_next) == tuple(car.state)
+        terminated = car.step(int(a))[2]
+        assert (p_next, v_next) == tuple(car.state) and arrived == terminated
+    assert at_goal.sum() > 10     # starts near the flag, some of them reaching it
 
 
 @pytest.mark.parametrize('repeat', [1, 8])
