@@ -7,11 +7,13 @@ import sys
 
 import gymnasium as gym
 import pytest
+import torch
 
 import main
 from conftest import ROOT, TINY, run_main
 
 sys.path.insert(0, os.path.join(ROOT, 'benchmarks'))   # the tests below call two benchmarks' functions
+import first_threshold  # noqa: E402
 import fixed_policies  # noqa: E402
 import optimum  # noqa: E402
 
@@ -32,6 +34,41 @@ def test_time_to_solve_runs_and_writes_nothing_where_it_is_run(tmp_path):
     assert -200 <= float(row[2]) < -110
     assert re.search(r'raw env, random actions: median [\d,]+ steps/s', out.stdout)
     # the run's model, log and curve went to its own temporary folder
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_first_threshold_scores_the_policy_the_run_saves_on_the_held_out_starts(tmp_path, monkeypatch):
+    scored, evaluate = [], main.evaluate_policy
+
+    def evaluate_and_keep(policy, env_id, n_episodes, first_seed, *args, **kwargs):
+        result = evaluate(policy, env_id, n_episodes, first_seed, *args, **kwargs)
+        if first_seed == first_threshold.HELDOUT_SEED:
+            scored.append(({k: v.clone() for k, v in policy.state_dict().items()}, n_episodes, result))
+        return result
+
+    monkeypatch.setattr(main, 'evaluate_policy', evaluate_and_keep)
+    model, trainer = tmp_path / 'm.pth', main.REINFORCE
+    flags = [*TINY, 'TRAINING_EPISODES=100000', 'MAX_ENV_STEPS=6000', f'MODEL_PATH={model}']
+    scores = first_threshold.first_crossing(0, 2000, 20, flags)
+    assert main.REINFORCE is trainer                                     # put back as it was
+    assert [s['env_steps'] // 2000 for s in scores] == [1, 2, 3]         # every 2,000 env steps
+    assert [s['heldout'] for s in scores] == [r['mean'] for _, _, r in scored]
+    # the last score is of the checkpoint saved there, on 20 held-out starts
+    weights, n_episodes, _ = scored[-1]
+    saved = main.read_checkpoint(str(model))['model']
+    assert n_episodes == 20 and all(torch.equal(saved[k], weights[k]) for k in saved)
+    assert scores[-1]['heldout'] < -110
+    # a run ends at its first held-out score at the threshold
+    monkeypatch.setattr(main, 'reward_threshold', lambda env_id: -200.0)
+    assert len(first_threshold.first_crossing(0, 2000, 20, flags)) == 1
+
+
+def test_first_threshold_prints_a_row_per_seed_and_writes_nothing_where_it_is_run(tmp_path):
+    out = run_benchmark('first_threshold.py', ['SEEDS=0,1', '--every', '2000', '--episodes', '20', *TINY,
+                                               'TRAINING_EPISODES=100000', 'MAX_ENV_STEPS=4000'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert re.findall(r'^(\d) \| never \| - \| - \| -$', out.stdout, re.MULTILINE) == ['0', '1'], out.stdout
+    assert 'env steps to the first held-out -110: n/a; reached on 0 of 2 seeds' in out.stdout
     assert list(tmp_path.iterdir()) == []
 
 

@@ -1,0 +1,96 @@
+"""When does the policy first reach -110 held out, not by a lucky evaluation?
+
+    python benchmarks/first_threshold.py [SEEDS=0,1,2,3,4] [--every 10000] [--episodes 1000]
+                                         [NAME=value ...]
+
+time_to_solve.py counts the env steps to the run's first periodic evaluation at -110: 100
+episodes, every 50,000 env steps. That figure comes in steps of 50,000, and it is the first of
+many noisy scores to pass, so a finer EVAL_INTERVAL brings it sooner on lucky evaluations as
+much as on better policies. Here every seed's run is main.py's default run (no learning
+changes: evaluations do not touch it), evaluated every `--every` env steps (EVAL_INTERVAL) and,
+at each of those evaluations, the averaged policy, the one that the run would save, is also
+scored on the same `--episodes` held-out starts (seeds 3,000,000 on, as time_to_solve.py's
+held-out figure). The run ends at the first of those scores at -110 or better. The held-out
+starts are the same every time, so the first crossing is the policy's, not the starts' luck.
+
+The held-out episodes run on the vector env (VECTOR_ENV; the same numbers as gymnasium's envs,
+tests/test_envs.py), which is what makes a thousand episodes at every point affordable.
+"""
+import argparse
+import contextlib
+import io
+import os
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
+import main  # noqa: E402
+from time_to_solve import HELDOUT_SEED, describe, int_list_arg  # noqa: E402
+
+
+class ReachedThreshold(Exception):
+    pass
+
+
+def held_out_trainer(episodes, scores):
+    """A REINFORCE that scores its averaged policy on the held-out starts at each evaluation
+    (appending to scores) and ends the run at the first score at the env's threshold."""
+    class HeldOut(main.REINFORCE):
+        def print_evaluation(self, record, *args):
+            super().print_evaluation(record, *args)
+            threshold = main.reward_threshold(self.config['ENV_ID'])
+            # given up below the threshold: the same verdict, sooner
+            score = main.evaluate_policy(self.average_policy, self.config['ENV_ID'], episodes,
+                                         HELDOUT_SEED, self.device, pass_mark=threshold,
+                                         vector=True)
+            scores.append({'env_steps': record['env_steps'], 'validation': record['mean'],
+                           'heldout': score['mean'], 'standard_error': score['std'] / episodes ** 0.5})
+            if score['mean'] >= threshold:
+                raise ReachedThreshold
+    return HeldOut
+
+
+def first_crossing(seed, every, episodes, extra):
+    """The held-out scores of one seed's run, up to its first at the threshold."""
+    folder = tempfile.mkdtemp(prefix=f'first_threshold_{seed}_')
+    config = main.parse_flags([f'SEED={seed}', 'SAVE_VIDEO=False', f'MODEL_PATH={folder}/model.pth',
+                               'LOG_PATH=None', 'CURVE_PATH=None', *extra, f'EVAL_INTERVAL={every}'])
+    scores, trainer = [], main.REINFORCE
+    main.REINFORCE = held_out_trainer(episodes, scores)   # build_trainer makes this one
+    try:
+        with contextlib.suppress(ReachedThreshold), contextlib.redirect_stdout(io.StringIO()):
+            main.run(config)
+    finally:
+        main.REINFORCE = trainer
+    return scores
+
+
+def main_benchmark(argv):
+    seeds, rest = int_list_arg(argv, 'SEEDS', [0, 1, 2, 3, 4])
+    parser = argparse.ArgumentParser()
+    parser.add_argument('--every', type=int, default=10_000)
+    parser.add_argument('--episodes', type=int, default=1000)
+    args, extra = parser.parse_known_args(rest)
+    threshold = main.reward_threshold(main.parse_flags(extra)['ENV_ID'])
+    print(f"seed | env steps to the first held-out mean >= {threshold:g} ({args.episodes} starts, "
+          f"checked every {args.every:,}) | held-out mean there +- standard error | "
+          f"the run's own evaluation there | the run's first evaluation >= {threshold:g}, if sooner")
+    firsts = []
+    for seed in seeds:
+        scores = first_crossing(seed, args.every, args.episodes, extra)
+        last = scores[-1]
+        reached = last['heldout'] >= threshold
+        lucky = next(s['env_steps'] for s in scores if s['validation'] >= threshold or s is last)
+        lucky = f"{lucky:,}" if lucky < last['env_steps'] else '-'
+        firsts.append(last['env_steps'] if reached else None)
+        if not reached:
+            print(f"{seed} | never | - | - | {lucky}")
+            continue
+        print(f"{seed} | {last['env_steps']:,} | {last['heldout']:.2f} +- "
+              f"{last['standard_error']:.2f} | {last['validation']:.1f} | {lucky}")
+    print(f"env steps to the first held-out {threshold:g}: {describe(firsts, lambda v: f'{v:,.0f}')}; "
+          f"reached on {sum(f is not None for f in firsts)} of {len(seeds)} seeds")
+
+
+if __name__ == '__main__':
+    main_benchmark(sys.argv[1:])
