@@ -1,6 +1,7 @@
 """The benchmarks import main.py's internals, so a change there can break them unseen: the ones
 that the README's tables of time, steps and ablations come from run here on a tiny budget."""
 import json
+import math
 import os
 import re
 import sys
@@ -134,6 +135,30 @@ def test_heldout_scores_a_checkpoint_as_it_was_trained(tmp_path):
     policy = main.load_policy(str(model))      # holds each action for 3 steps, as trained
     want = main.evaluate_policy(policy, 'MountainCar-v0', 150, 3_000_000)
     assert float(score[1]) == round(want['mean'], 2)
+
+
+def test_collapsed_reads_a_checkpoint_as_resume_would_and_leaves_it_as_it_was(tmp_path):
+    model = tiny_checkpoint(tmp_path, action_repeat=8)
+    before, files = model.read_bytes(), sorted(tmp_path.rglob('*'))
+    out = run_benchmark('collapsed.py', [str(model), '--updates', '10'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    steps = re.search(r': ([\d,]+) env steps, (\d+) updates$', out.stdout, re.MULTILINE)
+    checkpoint = main.read_checkpoint(str(model))
+    assert steps and int(steps[1].replace(',', '')) == checkpoint['env_steps'], out.stdout
+    assert int(steps[2]) == checkpoint['updates']
+    episode = re.search(r'^one training episode: ([\d,]+) env steps, cut by the time limit; entropy '
+                        r'([\d.e+-]+); .* median of ([\d.]+) \(least ([\d.]+)\); the most likely '
+                        r'action on its states: 0: ([\d,]+), 1: ([\d,]+), 2: ([\d,]+)$', out.stdout, re.MULTILINE)
+    assert episode, out.stdout
+    assert int(episode[1].replace(',', '')) == 300                     # TINY's training time limit
+    assert 0 < float(episode[2]) <= round(math.log(3), 2)
+    assert float(episode[3]) >= float(episode[4]) >= 0
+    assert sum(int(n.replace(',', '')) for n in episode.groups()[4:]) == math.ceil(300 / 8)   # an action per 8 steps
+    after = ', '.join(rf'{n}: [\d.e+-]+' for n in (1, 2, 5, 10))     # the updates' marks
+    assert re.search(rf"^entropy after the guard's updates on that episode: {after}$", out.stdout,
+                     re.MULTILINE), out.stdout
+    assert model.read_bytes() == before                                 # the checkpoint untouched
+    assert sorted(tmp_path.rglob('*')) == files                        # and nothing written
 
 
 def test_optimum_finds_sequences_that_reach_the_flag_and_beat_pushing_with_the_velocity():
