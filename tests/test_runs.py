@@ -33,6 +33,16 @@ def test_same_seed_same_run(tiny):
     assert not torch.equal(params_of(a.policy_network), params_of(c.policy_network))
 
 
+def test_evaluations_do_not_touch_the_learning(tiny):
+    # benchmarks/first_threshold.py and the README's EVAL_INTERVAL figures rest on this: how often
+    # a run evaluates changes what it sees of the policy, not the policy
+    often, seldom = tiny_trainer(tiny, 'EVAL_INTERVAL=500'), tiny_trainer(tiny, 'EVAL_INTERVAL=3000')
+    assert len(often.history) > len(seldom.history) >= 1
+    assert often.env_steps == seldom.env_steps and often.updates == seldom.updates
+    for network in ('policy_network', 'average_policy', 'value_network'):
+        assert torch.equal(params_of(getattr(often, network)), params_of(getattr(seldom, network)))
+
+
 def test_threads_apply_to_the_update_only(tiny, monkeypatch):
     seen = []
     update_policy = main.REINFORCE.update_policy
