@@ -11,7 +11,8 @@ changes: evaluations do not touch it), evaluated every `--every` env steps (EVAL
 at each of those evaluations, the averaged policy, the one that the run would save, is also
 scored on the same `--episodes` held-out starts (seeds 3,000,000 on, as time_to_solve.py's
 held-out figure). The run ends at the first of those scores at -110 or better. The held-out
-starts are the same every time, so the first crossing is the policy's, not the starts' luck.
+starts are the same every time, so a crossing depends far less on the luck of the starts than
+an evaluation on 100 fresh ones does; the standard error printed beside it says how much is left.
 
 The held-out episodes run on the vector env (VECTOR_ENV; the same numbers as gymnasium's envs,
 tests/test_envs.py), which is what makes a thousand episodes at every point affordable.
