@@ -14,8 +14,9 @@ held-out figure). The run ends at the first of those scores at -110 or better. T
 starts are the same every time, so a crossing depends far less on the luck of the starts than
 an evaluation on 100 fresh ones does; the standard error printed beside it says how much is left.
 
-The held-out episodes run on the vector env (VECTOR_ENV; the same numbers as gymnasium's envs,
-tests/test_envs.py), which is what makes a thousand episodes at every point affordable.
+The held-out episodes of MountainCar-v0 run on the vector env (VECTOR_ENV; the same numbers as
+gymnasium's envs, tests/test_envs.py), which is what makes a thousand episodes at every point
+affordable; another ENV_ID (or POLICY=cnn's frames) runs on gymnasium's.
 """
 import argparse
 import contextlib
@@ -40,10 +41,11 @@ def held_out_trainer(episodes, scores):
         def print_evaluation(self, record, *args):
             super().print_evaluation(record, *args)
             threshold = main.reward_threshold(self.config['ENV_ID'])
-            # given up below the threshold: the same verdict, sooner
+            # given up below the threshold, as the run's own evaluations are (EVAL_GIVE_UP): the
+            # same verdict, sooner
+            give_up = threshold if self.config['EVAL_GIVE_UP'] else None
             score = main.evaluate_policy(self.average_policy, self.config['ENV_ID'], episodes,
-                                         HELDOUT_SEED, self.device, pass_mark=threshold,
-                                         vector=True)
+                                         HELDOUT_SEED, self.device, pass_mark=give_up, vector=True)
             scores.append({'env_steps': record['env_steps'], 'validation': record['mean'],
                            'heldout': score['mean'], 'standard_error': score['std'] / episodes ** 0.5})
             if score['mean'] >= threshold:
