@@ -1376,8 +1376,8 @@ def main(argv=None):
 
 
 # ==========================================================================================
-# Plumbing: flags, devices, envs (the vector env, the ActionRepeat wrapper), files, signals, the study's
-# storage.
+# Plumbing: flags, devices, envs (the vector env, the ActionRepeat wrapper), files, signals,
+# the study's storage.
 # Nothing below is reinforcement learning; a first read can stop here.
 # ==========================================================================================
 

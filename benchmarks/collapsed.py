@@ -39,10 +39,10 @@ def policy_on(trainer, episode):
     """Entropy, logit margins (the most likely action's minus the next one's) and how often each
     action is the most likely one, on the episode's states."""
     with torch.no_grad():
-        states = torch.from_numpy(episode.observations)
-        logits = trainer.policy_network.logits(states)
+        pi = trainer.policy_network.distribution(torch.from_numpy(episode.observations))
+        logits = pi.logits     # log pi(a|s): the network's logits less their logsumexp, same margins
         top2 = logits.topk(2, dim=-1).values
-        entropy = trainer.policy_network.distribution(states).entropy().mean().item()
+        entropy = pi.entropy().mean().item()
     counts = torch.bincount(logits.argmax(dim=-1), minlength=logits.shape[-1])
     return entropy, (top2[:, 0] - top2[:, 1]).tolist(), counts.tolist()
 

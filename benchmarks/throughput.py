@@ -138,13 +138,16 @@ def main_benchmark():
         raw_rate = (rate(raws[-2]) + rate(raws[-1])) / 2
         ratios.append(rate(ours_runs[-1]) / raw_rate)
         one_thread_ratios.append(rate(one_thread_runs[-1]) / raw_rate)
+    # in the order they always ran: the vector env, then the two runs of the same steps
+    vector = measure('vector', args.steps)
+    ours_common, article_common = measure('ours', args.common_steps), measure('article', args.common_steps)
     rows = [
         ('raw env, random actions', median_run(raws)),
-        ('vector env (VECTOR_ENV), 8 cars, random actions', measure('vector', args.steps)),
+        ('vector env (VECTOR_ENV), 8 cars, random actions', vector),
         (f'main.py training, {args.steps:,} steps', median_run(ours_runs)),
         (f'main.py training, THREADS=1, {args.steps:,} steps', median_run(one_thread_runs)),
-        (f'main.py training, first {args.common_steps:,} steps', measure('ours', args.common_steps)),
-        (f'article loop, first {args.common_steps:,} steps', measure('article', args.common_steps)),
+        (f'main.py training, first {args.common_steps:,} steps', ours_common),
+        (f'article loop, first {args.common_steps:,} steps', article_common),
         (f'main.py, TRAIN_TIME_LIMIT=None, {args.long_steps:,} steps',
          measure('ours', args.long_steps, ['TRAIN_TIME_LIMIT=None'])),
         (f'main.py, TRAIN_TIME_LIMIT=1000, {args.long_steps:,} steps',
@@ -165,8 +168,8 @@ def main_benchmark():
         values = sorted(values)
         print(f"{name} / raw env, {args.repeats} runs each between two raw ones: "
               + ', '.join(f'{r:.2f}x' for r in values) + f" (median {values[len(values) // 2]:.2f}x)")
-    ours_common, article_common = rate(rows[4][1]), rate(rows[5][1])
-    print(f"main.py / article on the same {args.common_steps:,} steps: {ours_common / article_common:.0f}x")
+    print(f"main.py / article on the same {args.common_steps:,} steps: "
+          f"{rate(ours_common) / rate(article_common):.0f}x")
 
 
 if __name__ == '__main__':
