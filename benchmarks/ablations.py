@@ -17,20 +17,23 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from time_to_solve import int_list_arg, main, raw_steps_per_second, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
-# The defaults of session 9: the first Optuna study's flags, each action held for 4 steps
-SESSION_9 = [f'{name}={value}' for name, value in main.FIRST_STUDY.items()]
-# The defaults before session 9: those acting at every step, a stop at -105 confirmed on 500
-BEFORE_SESSION_9 = [*SESSION_9, 'ACTION_REPEAT=1', 'STOP_RETURN=-105', 'CONFIRM_EPISODES=500']
-# The defaults of issue 7, before the Optuna study replaced the nine flags it tunes
-ISSUE_7 = ['ACTION_REPEAT=1', 'STOP_RETURN=-105', 'CONFIRM_EPISODES=500', 'NUM_ENVS=32',
-           'EPISODES_PER_UPDATE=16', 'UPDATE_STEPS=8192', 'GAMMA=0.995', 'LEARNING_RATE=1e-3',
-           'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01', 'POLICY_AVERAGE=0.05',
-           'TRAIN_TIME_LIMIT=5000']
-BEFORE_ISSUE_7 = ['ACTION_REPEAT=1', 'STOP_RETURN=-105', 'NUM_ENVS=32', 'EPISODES_PER_UPDATE=32',
-                  'UPDATE_STEPS=None', 'GAMMA=0.999', 'LEARNING_RATE=1e-3',
-                  'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01', 'TRAIN_TIME_LIMIT=5000',
-                  'BOOTSTRAP_CUT=False', 'SUCCESS_GUARD=False', 'POLICY_AVERAGE=1',
-                  'CONFIRM_EPISODES=100', 'EVAL_GIVE_UP=False']
+# The first Optuna study's flags (main.FIRST_STUDY), each action held for 4 steps
+FIRST_STUDY_FLAGS = [f'{name}={value}' for name, (_, value) in main.FIRST_STUDY.items()]
+# The same acting at every step, with a stop at -105 confirmed on 500 episodes
+FIRST_STUDY_EVERY_STEP = [*FIRST_STUDY_FLAGS, 'ACTION_REPEAT=1', 'STOP_RETURN=-105',
+                          'CONFIRM_EPISODES=500']
+# Flags set by hand, with no Optuna study, acting at every step
+HAND_SET = ['ACTION_REPEAT=1', 'STOP_RETURN=-105', 'CONFIRM_EPISODES=500', 'NUM_ENVS=32',
+            'EPISODES_PER_UPDATE=16', 'UPDATE_STEPS=8192', 'GAMMA=0.995', 'LEARNING_RATE=1e-3',
+            'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01', 'POLICY_AVERAGE=0.05',
+            'TRAIN_TIME_LIMIT=5000']
+# The first flags that learned: bigger batches, gamma 0.999, and no bootstrap at a cut, no
+# success guard, no averaged policy, a confirmation on 100 episodes
+HAND_SET_BARE = ['ACTION_REPEAT=1', 'STOP_RETURN=-105', 'NUM_ENVS=32', 'EPISODES_PER_UPDATE=32',
+                 'UPDATE_STEPS=None', 'GAMMA=0.999', 'LEARNING_RATE=1e-3',
+                 'VALUE_LEARNING_RATE=3e-3', 'ENTROPY_COEF=0.01', 'TRAIN_TIME_LIMIT=5000',
+                 'BOOTSTRAP_CUT=False', 'SUCCESS_GUARD=False', 'POLICY_AVERAGE=1',
+                 'CONFIRM_EPISODES=100', 'EVAL_GIVE_UP=False']
 VARIANTS = [
     ('defaults', []),
     ('no baseline (so no bootstrap at a cut either)', ['BASELINE=False']),
@@ -55,10 +58,10 @@ VARIANTS = [
     ('a new action at every step (the article)', ['ACTION_REPEAT=1']),
     ('each action held for 2 steps', ['ACTION_REPEAT=2']),
     ('each action held for 4 steps', ['ACTION_REPEAT=4']),
-    ("the defaults of session 9 (the first study's flags)", SESSION_9),
-    ('the defaults before session 9 (the same, acting at every step)', BEFORE_SESSION_9),
-    ('the defaults of issue 7', ISSUE_7),
-    ('the defaults before issue 7', BEFORE_ISSUE_7),
+    ("the first study's flags, each action held for 4 steps", FIRST_STUDY_FLAGS),
+    ("the first study's flags, acting at every step", FIRST_STUDY_EVERY_STEP),
+    ('flags set by hand, acting at every step', HAND_SET),
+    ('the first flags that learned (no bootstrap, guard or averaging)', HAND_SET_BARE),
     ("gymnasium's envs stepped one by one, not the vector env", ['VECTOR_ENV=False']),
 ]
 

@@ -24,11 +24,12 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 import main  # noqa: E402
+from plumbing import checkpoints  # noqa: E402
 
 
 def trainer_from_checkpoint(path):
     """The trainer of the run that saved path, as RESUME=True rebuilds it."""
-    saved = main.read_checkpoint(path)['config']
+    saved = checkpoints.read(path)['config']
     config = {**main.default_config(), **saved, 'MODEL_PATH': path, 'SAVE_MODEL': False}
     trainer = main.build_trainer(config, torch.device('cpu'))
     trainer.load_checkpoint(path)

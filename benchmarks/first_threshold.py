@@ -38,8 +38,10 @@ def held_out_trainer(episodes, scores):
     """A REINFORCE that scores its averaged policy on the held-out starts at each evaluation
     (appending to scores) and ends the run at the first score at the env's threshold."""
     class HeldOut(main.REINFORCE):
-        def print_evaluation(self, record, *args):
-            super().print_evaluation(record, *args)
+        def train(self, *args, **kwargs):
+            return super().train(*args, on_evaluation=self.score_held_out, **kwargs)
+
+        def score_held_out(self, record):
             threshold = main.reward_threshold(self.config['ENV_ID'])
             # given up below the threshold, as the run's own evaluations are (EVAL_GIVE_UP): the
             # same verdict, sooner

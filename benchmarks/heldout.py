@@ -15,14 +15,15 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [HERE, os.path.join(HERE, '..')]
 import main  # noqa: E402
+from plumbing import checkpoints  # noqa: E402
 from time_to_solve import HELDOUT_EPISODES, HELDOUT_SEED  # noqa: E402
 
 GROUP = 100
 
 
 def heldout(path, n_episodes=HELDOUT_EPISODES):
-    checkpoint = main.read_checkpoint(path)
-    policy = main.policy_from_checkpoint(checkpoint, path)
+    checkpoint = checkpoints.read(path)
+    policy = checkpoints.policy_from(checkpoint, path, main.POLICY_CLASSES)
     env_id = checkpoint['config']['ENV_ID']
     returns, reached = [], []
     for first in range(0, n_episodes, GROUP):

@@ -1,6 +1,6 @@
 """Does a change to the updates, made once the policy first meets the threshold, bring a stricter
-stop sooner? (Issue 7: after its first evaluation at -110 a default run spends as long again
-waiting for a confirmed -105, and its held-out mean then lands a little below -105.)
+stop sooner? After its first evaluation at -110, a default run spends several times as long again
+waiting for a confirmed -100.
 
     python benchmarks/late_phase.py VARIANT [SEEDS=0,1,2,3,4] [NAME=value ...]
 
@@ -34,8 +34,10 @@ def late_phase_trainer(change):
     class LatePhase(main.REINFORCE):
         switched = False
 
-        def print_evaluation(self, record, *args):
-            super().print_evaluation(record, *args)
+        def train(self, *args, **kwargs):
+            return super().train(*args, on_evaluation=self.switch_at_the_threshold, **kwargs)
+
+        def switch_at_the_threshold(self, record):
             threshold = main.reward_threshold(self.config['ENV_ID'])
             if self.switched or record['mean'] < threshold:
                 return
@@ -45,7 +47,7 @@ def late_phase_trainer(change):
                     group['lr'] *= change.get('lr_factor', 1.0)
             # in place: train() reads the flags from this same dict
             self.config.update({k: v for k, v in change.items() if k != 'lr_factor'})
-            self.progress.print(f"late phase from {self.env_steps:,} env steps: {change}")
+            print(f"late phase from {self.env_steps:,} env steps: {change}", flush=True)
     return LatePhase
 
 

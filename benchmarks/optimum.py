@@ -7,7 +7,7 @@ start is the shortest sequence of actions that takes the car to the flag. This f
 breadth-first: every sequence of actions, each held for --repeat env steps (ACTION_REPEAT), one
 decision at a time, keeping one car of those that land in the same small cell of (position,
 velocity) (its own state, not the cell's centre). The first sequence to reach the flag is
-replayed on gymnasium's env (through main.ActionRepeat), and the replay's return is the figure.
+replayed on gymnasium's env (through plumbing/envs.py's ActionRepeat), and the replay's return is the figure.
 Merging cars can only lose sequences, so every figure is reached by a real sequence; that none
 better was lost is checked by a finer --cell giving the same figures.
 
@@ -25,6 +25,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [HERE, os.path.join(HERE, '..')]
 import main  # noqa: E402
+from plumbing.envs import ActionRepeat, car_step  # noqa: E402
 from time_to_solve import HELDOUT_EPISODES, HELDOUT_SEED  # noqa: E402
 
 ENV_ID = 'MountainCar-v0'
@@ -51,7 +52,7 @@ def shortest_actions(car, start, repeat, cell=CELL, limit=200):
         for step in range(repeat):
             if decision * repeat + step >= limit:
                 return None
-            p, v, arrived = main.car_step(car, p, v, action)
+            p, v, arrived = car_step(car, p, v, action)
             if arrived.any():
                 return actions_to(history, int(np.argmax(arrived)), parent, action)
         keep = one_per_cell(p, v, cell)
@@ -84,7 +85,7 @@ def replay(env, seed, actions):
 
 def best_returns(n_episodes, repeat, cell=CELL, first_seed=HELDOUT_SEED):
     """The best return found for each start (seeds first_seed, first_seed + 1, ...)."""
-    env = main.ActionRepeat(gym.make(ENV_ID), repeat)
+    env = ActionRepeat(gym.make(ENV_ID), repeat)
     returns = []
     for seed in range(first_seed, first_seed + n_episodes):
         env.reset(seed=seed)

@@ -22,6 +22,8 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import main  # noqa: E402
+from plumbing import checkpoints  # noqa: E402
+from plumbing.training_log import read_training_log  # noqa: E402
 
 FLAGS = ['TRAIN_TIME_LIMIT=1000', 'EVAL_INTERVAL=1000', 'EVAL_EPISODES=2', 'STOP_RETURN=None',
          'HIDDEN_DIM=512', 'TRAINING_EPISODES=1000000', 'SAVE_VIDEO=False']
@@ -69,9 +71,9 @@ def main_(kills):
             left_before = temporaries(folder)
             mid_write += bool(left_before)
             try:
-                checkpoint = main.read_checkpoint(os.path.join(folder, 'model', 'model.pth'))
+                checkpoint = checkpoints.read(os.path.join(folder, 'model', 'model.pth'))
                 main.load_policy(os.path.join(folder, 'model', 'model.pth'))
-                rows = main.read_training_log(os.path.join(folder, 'model', 'training_log.csv'),
+                rows = read_training_log(os.path.join(folder, 'model', 'training_log.csv'),
                                               checkpoint['env_steps'])
                 status = f"loads: {checkpoint['env_steps']:,} steps, {len(rows)} log rows"
             except Exception as e:   # what this benchmark looks for

@@ -19,7 +19,7 @@ import optuna
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..')
 sys.path.insert(0, ROOT)
-import main  # noqa: E402
+from plumbing.study import counted_trials, make_storage  # noqa: E402
 
 
 def run_study(n_workers, flags, folder):
@@ -31,8 +31,8 @@ def run_study(n_workers, flags, folder):
     if any(w.wait() != 0 for w in workers):
         sys.exit(f"a worker failed (flags {flags})")
     seconds = time.perf_counter() - start
-    study = optuna.load_study(study_name='reinforce', storage=main.make_storage(f'{folder}/study.log'))
-    counts = {state: sum(t.state.name == state for t in main.counted_trials(study))
+    study = optuna.load_study(study_name='reinforce', storage=make_storage(f'{folder}/study.log'))
+    counts = {state: sum(t.state.name == state for t in counted_trials(study))
               for state in ('COMPLETE', 'PRUNED', 'FAIL')}
     return seconds, counts
 

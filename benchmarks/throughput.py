@@ -5,7 +5,7 @@
 
 Each measurement runs in a fresh subprocess (so peak RSS is its own), one after another:
   raw      gymnasium's MountainCar-v0 with random actions: the ceiling (every "x raw" is of it)
-  vector   main.MountainCarVector (VECTOR_ENV) with random actions: its 8 cars, each action
+  vector   MountainCarVector (VECTOR_ENV, plumbing/envs.py) with random actions: its 8 cars, each action
            held for 8 env steps, as the defaults step them: the ceiling of the default collection
   ours     main.py's training (collection and updates), default flags, --steps env steps
            (--repeats runs, each between two raw ones: see the ratio line)
@@ -51,7 +51,8 @@ def worker_raw(steps, extra=(), seed=0):
 def worker_vector(steps, extra=(), seed=0):
     import numpy as np
     import main
-    envs = main.MountainCarVector(main.NUM_ENVS, main.TRAIN_TIME_LIMIT, main.ACTION_REPEAT)
+    from plumbing.envs import MountainCarVector
+    envs = MountainCarVector(main.NUM_ENVS, main.TRAIN_TIME_LIMIT, main.ACTION_REPEAT)
     envs.reset(range(len(envs)))
     actions = np.random.default_rng(seed).integers(0, 3, (steps // len(envs) + 1, len(envs)))
     done, start = 0, time.perf_counter()

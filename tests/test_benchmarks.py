@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import main
+from plumbing import checkpoints
 from conftest import ROOT, TINY, run_main
 
 sys.path.insert(0, os.path.join(ROOT, 'benchmarks'))   # the tests below call two benchmarks' functions
@@ -56,7 +57,7 @@ def test_first_threshold_scores_the_policy_the_run_saves_on_the_held_out_starts(
     assert [s['heldout'] for s in scores] == [r['mean'] for _, _, r in scored]
     # the last score is of the checkpoint saved there, on 20 held-out starts
     weights, n_episodes, _ = scored[-1]
-    saved = main.read_checkpoint(str(model))['model']
+    saved = checkpoints.read(str(model))['model']
     assert n_episodes == 20 and all(torch.equal(saved[k], weights[k]) for k in saved)
     assert scores[-1]['heldout'] < -110
     # a run ends at its first held-out score at the threshold
@@ -143,7 +144,7 @@ def test_collapsed_reads_a_checkpoint_as_resume_would_and_leaves_it_as_it_was(tm
     out = run_benchmark('collapsed.py', [str(model), '--updates', '10'], tmp_path)
     assert out.returncode == 0, out.stderr
     steps = re.search(r': ([\d,]+) env steps, (\d+) updates$', out.stdout, re.MULTILINE)
-    checkpoint = main.read_checkpoint(str(model))
+    checkpoint = checkpoints.read(str(model))
     assert steps and int(steps[1].replace(',', '')) == checkpoint['env_steps'], out.stdout
     assert int(steps[2]) == checkpoint['updates']
     episode = re.search(r'^one training episode: ([\d,]+) env steps, cut by the time limit; entropy '

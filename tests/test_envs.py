@@ -4,6 +4,7 @@ import pytest
 import torch
 
 import main
+from plumbing.envs import GymnasiumEnvs, MountainCarVector, car_step
 from test_runs import PushWithVelocity, interrupted_and_resumed, params_of, tiny_trainer
 
 
@@ -22,7 +23,7 @@ def test_car_step_lands_every_car_on_the_bits_of_gymnasiums_step():
     starts = np.column_stack([rng.uniform(-1.25, 0.6, 3000), rng.uniform(-0.08, 0.08, 3000)])
     starts[:100, 0] = car.min_position
     actions = rng.integers(0, 3, len(starts))
-    position, velocity, at_goal = main.car_step(car, starts[:, 0], starts[:, 1], actions)
+    position, velocity, at_goal = car_step(car, starts[:, 0], starts[:, 1], actions)
     for (p, v), a, p_next, v_next, arrived in zip(starts, actions, position, velocity, at_goal):
         car.state = np.array([p, v])
         terminated = car.step(int(a))[2]
@@ -34,7 +35,7 @@ def test_car_step_lands_every_car_on_the_bits_of_gymnasiums_step():
 @pytest.mark.parametrize('limit', [-1, 150], ids=['no-time-limit', 'limit-150'])
 def test_the_vector_env_steps_resets_and_saves_as_gymnasiums_envs_do(repeat, limit):
     vector, gymnasium = both_kinds(8, repeat, limit)
-    assert isinstance(vector, main.MountainCarVector) and isinstance(gymnasium, main.GymnasiumEnvs)
+    assert isinstance(vector, MountainCarVector) and isinstance(gymnasium, GymnasiumEnvs)
     assert (vector.observation_space, vector.action_space) == \
         (gymnasium.observation_space, gymnasium.action_space)
     seeds = [17 * i + 3 for i in range(8)]
@@ -106,8 +107,8 @@ def test_an_evaluation_is_the_same_on_either_env(repeat, pass_mark):
 def test_a_run_is_the_same_with_either_env(tiny, variant):
     vector = tiny_trainer([*tiny, *variant, 'VECTOR_ENV=True'])
     gymnasium = tiny_trainer([*tiny, *variant, 'VECTOR_ENV=False'])
-    assert isinstance(vector.envs, main.MountainCarVector)
-    assert isinstance(gymnasium.envs, main.GymnasiumEnvs)
+    assert isinstance(vector.envs, MountainCarVector)
+    assert isinstance(gymnasium.envs, GymnasiumEnvs)
     assert (vector.env_steps, vector.episode, vector.updates) == \
         (gymnasium.env_steps, gymnasium.episode, gymnasium.updates) and vector.updates > 0
     assert torch.equal(params_of(vector.policy_network), params_of(gymnasium.policy_network))
@@ -121,13 +122,13 @@ def test_a_checkpoint_of_one_env_resumes_on_the_other(tiny, tmp_path):
     whole = tiny_trainer(args)
     resumed = interrupted_and_resumed(main.parse_flags([*args, 'VECTOR_ENV=False']), path,
                                       at_evaluation=2, resume_flags={'VECTOR_ENV': True})
-    assert isinstance(resumed.envs, main.MountainCarVector)
+    assert isinstance(resumed.envs, MountainCarVector)
     assert resumed.env_steps == whole.env_steps
     assert torch.equal(params_of(resumed.policy_network), params_of(whole.policy_network))
 
 
 def test_frames_and_other_envs_stay_gymnasiums(tiny):
     config = main.parse_flags([*tiny, 'ENV_ID=MountainCarContinuous-v0'])
-    assert isinstance(main.make_training_envs(config), main.GymnasiumEnvs)
+    assert isinstance(main.make_training_envs(config), GymnasiumEnvs)
     config = main.parse_flags([*tiny, 'POLICY=cnn'])
-    assert isinstance(main.make_training_envs(config), main.GymnasiumEnvs)
+    assert isinstance(main.make_training_envs(config), GymnasiumEnvs)

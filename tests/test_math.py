@@ -189,12 +189,12 @@ def test_advantages_subtract_the_baseline_and_normalize(tiny):
                                trainer.value_network.fc3.bias)[0]
     torch.testing.assert_close(trainer.value_network.fc3.bias.grad, want)
     raw = returns - baseline
-    got = trainer.compute_advantages(returns, baseline)
+    got = main.compute_advantages(returns, baseline, normalize=config['NORMALIZE_ADVANTAGES'])
     np.testing.assert_allclose(got, (raw - raw.mean()) / (raw.std() + 1e-8), rtol=1e-4, atol=1e-5)
     trainer.config = {**config, 'BASELINE': False, 'NORMALIZE_ADVANTAGES': False}
     no_baseline, _ = trainer.fit_baseline(observations, returns, [64])
     assert torch.equal(no_baseline, torch.zeros(64))
-    assert torch.equal(trainer.compute_advantages(returns, no_baseline), returns)
+    assert torch.equal(main.compute_advantages(returns, no_baseline, normalize=False), returns)
 
 
 def test_explained_variance():
@@ -307,7 +307,7 @@ def test_max_lag_keeps_the_steps_of_the_last_policies(tiny):
     trainer.updates = 7
     e = episode(5, True, np.random.default_rng(0))
     e.sampled_by = np.array([4, 5, 6, 6, 7], dtype=np.int32)
-    assert trainer.recent_steps([e]).tolist() == [0.0, 0.0, 1.0, 1.0, 1.0]
+    assert main.recent_steps([e], trainer.updates, trainer.config['MAX_LAG']).tolist() == [0.0, 0.0, 1.0, 1.0, 1.0]
 
 
 @pytest.mark.parametrize('w', [0.25, 1.0])

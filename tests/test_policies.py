@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import main
+from plumbing.envs import FRAME_STACK
 from conftest import run_main
 
 CONTINUOUS = ['ENV_ID=MountainCarContinuous-v0', 'TRAIN_TIME_LIMIT=300', 'NUM_ENVS=4',
@@ -41,7 +42,7 @@ def test_gaussian_samples_follow_the_distribution():
     assert abs(actions.mean() - mu) < 0.02 and abs(actions.std() - 0.5) < 0.02
 
 
-FRAMES = (main.FRAME_STACK, 50, 75)
+FRAMES = (FRAME_STACK, 50, 75)
 
 
 def cnn():
@@ -244,7 +245,8 @@ def test_cnn_defaults_and_refusals():
     # the variants keep the flags they were measured with, not the second study's
     for flags in (['POLICY=lstm'], ['POLICY=cnn'], ['ENV_ID=MountainCarContinuous-v0']):
         config = main.parse_flags(flags)
-        assert config['GAMMA'] == main.FIRST_STUDY['GAMMA'] != main.GAMMA
-        assert config['NUM_ENVS'] == main.FIRST_STUDY['NUM_ENVS'] != main.NUM_ENVS
+        assert (main.GAMMA, config['GAMMA']) == main.FIRST_STUDY['GAMMA'] and config['GAMMA'] != main.GAMMA
+        assert (main.NUM_ENVS, config['NUM_ENVS']) == main.FIRST_STUDY['NUM_ENVS']
+        assert config['NUM_ENVS'] != main.NUM_ENVS
     assert main.parse_flags(['POLICY=lstm'])['ACTION_REPEAT'] == 4
     assert main.parse_flags(['ENV_ID=MountainCarContinuous-v0'])['ACTION_REPEAT'] == 1

@@ -9,6 +9,8 @@ import pytest
 import torch
 
 import main
+from plumbing import files
+from plumbing.training_log import TrainingLog
 from conftest import run_main
 
 
@@ -201,7 +203,7 @@ class Boom:
 def test_params_file_round_trip_and_refusals(tmp_path):
     defaults = main.parse_flags([])
     path = tmp_path / 'params.pkl'
-    main.save_params_file(str(path), {'LEARNING_RATE': 0.002, 'GAMMA': 0.995, 'NUM_ENVS': 8})
+    files.save_params_file(str(path), {'LEARNING_RATE': 0.002, 'GAMMA': 0.995, 'NUM_ENVS': 8})
     params = main.load_params(str(path), defaults)
     assert params == {'LEARNING_RATE': 0.002, 'GAMMA': 0.995, 'NUM_ENVS': 8}
     assert isinstance(params['NUM_ENVS'], int)
@@ -287,7 +289,7 @@ def test_ctrl_c_during_a_write_waits_until_the_file_is_whole(tmp_path):
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with pytest.raises(KeyboardInterrupt):
-            main.atomic_write(str(path), write)
+            files.atomic_write(str(path), write)
     finally:
         signal.signal(signal.SIGINT, previous)
     assert path.read_bytes() == b'new, whole'
@@ -302,7 +304,7 @@ def test_a_failed_write_keeps_the_old_file(tmp_path):
         f.write(b'half')
         raise OSError('disk full')
     with pytest.raises(OSError):
-        main.atomic_write(str(path), write)
+        files.atomic_write(str(path), write)
     assert path.read_bytes() == b'old'
     assert os.listdir(tmp_path) == ['model.pth']
 
@@ -509,7 +511,7 @@ def test_the_training_log_has_a_row_per_update_and_a_resume_appends(tiny, tmp_pa
     with open(log) as f:
         rows = list(csv.DictReader(f))
     checkpoint = torch.load(model, weights_only=True)
-    assert tuple(rows[0]) == main.TrainingLog.COLUMNS
+    assert tuple(rows[0]) == TrainingLog.COLUMNS
     assert len(rows) == checkpoint['updates']                  # one row per update
     assert [int(r['updates']) for r in rows] == list(range(1, len(rows) + 1))
     assert all(-1 <= float(r['return']) / float(r['length']) <= -1 for r in rows)   # r_t = -1
@@ -557,9 +559,9 @@ def test_a_gif_video(tiny, tmp_path):
 def test_a_nearly_full_disk_is_refused(tmp_path, monkeypatch):
     import collections
     usage = collections.namedtuple('usage', 'total used free')
-    monkeypatch.setattr(main.shutil, 'disk_usage', lambda path: usage(10 ** 9, 10 ** 9 - 2 ** 20, 2 ** 20))
+    monkeypatch.setattr(files.shutil, 'disk_usage', lambda path: usage(10 ** 9, 10 ** 9 - 2 ** 20, 2 ** 20))
     with pytest.raises(main.UsageError, match=r'MODEL_PATH=.*less than 16 MiB free'):
-        main.check_writable('MODEL_PATH', str(tmp_path / 'm.pth'))
+        files.check_writable('MODEL_PATH', str(tmp_path / 'm.pth'))
     assert os.listdir(tmp_path) == []
 
 

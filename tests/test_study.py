@@ -13,6 +13,8 @@ import pytest
 import torch
 
 import main
+from plumbing.study import counted_trials, in_search_space, make_storage
+from plumbing.study import open_study as open_study_in
 from conftest import ROOT, run_main
 
 # A trial here trains 1 seed for 3,000 steps: seconds, not minutes.
@@ -25,21 +27,25 @@ def study_args(tiny, tmp_path, *extra):
 
 
 def load_study(storage, name='reinforce'):
-    return optuna.load_study(study_name=name, storage=main.make_storage(str(storage)))
+    return optuna.load_study(study_name=name, storage=make_storage(str(storage)))
+
+
+def open_study(config):
+    return open_study_in(config, optuna.pruners.NopPruner(), main.Optimizer.SEARCH_SPACE)
 
 
 def states(study):
-    return sorted(t.state.name for t in main.counted_trials(study))
+    return sorted(t.state.name for t in counted_trials(study))
 
 
 def test_the_search_space_holds_the_defaults_and_a_new_study_starts_with_them(tmp_path):
     config = main.parse_flags([f'STORAGE={tmp_path}/study.log'])
-    assert main.in_search_space(config)
-    study = main.open_study(config)
+    assert in_search_space(config, main.Optimizer.SEARCH_SPACE)
+    study = open_study(config)
     [first] = study.trials
     assert first.state == optuna.trial.TrialState.WAITING
     assert first.system_attrs['fixed_params'] == {n: config[n] for n in main.Optimizer.SEARCH_SPACE}
-    main.open_study(config)           # opened again: continued, not queued twice
+    open_study(config)           # opened again: continued, not queued twice
     assert len(load_study(tmp_path / 'study.log').trials) == 1
 
 
@@ -47,7 +53,7 @@ def test_a_tiny_study_end_to_end_then_continued_then_loaded(tiny, tmp_path):
     result = run_main(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=3'), tmp_path)
     assert result.returncode == 0, result.stderr
     assert result.stdout.count('trials done') == 3
-    assert len(main.counted_trials(load_study(tmp_path / 'study.log'))) == 3
+    assert len(counted_trials(load_study(tmp_path / 'study.log'))) == 3
     params = main.load_params(str(tmp_path / 'params.pkl'), main.parse_flags([]))
     assert set(params) == set(main.Optimizer.SEARCH_SPACE)
     assert isinstance(params['NUM_ENVS'], int) and isinstance(params['LEARNING_RATE'], float)
@@ -66,7 +72,7 @@ def test_a_tiny_study_end_to_end_then_continued_then_loaded(tiny, tmp_path):
     assert (tmp_path / 'study.log').read_bytes() == journal     # a full study is only read
     result = run_main(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=4'), tmp_path)
     assert result.returncode == 0 and result.stdout.count('trials done') == 1
-    assert len(main.counted_trials(load_study(tmp_path / 'study.log'))) == 4
+    assert len(counted_trials(load_study(tmp_path / 'study.log'))) == 4
 
     # LOAD_PARAMS=True trains with every tuned flag, and says which
     params = main.load_params(str(tmp_path / 'params.pkl'), main.parse_flags([]))
@@ -98,7 +104,7 @@ def test_two_workers_on_one_journal_file_run_exactly_the_budget(tiny, tmp_path):
     assert all('trials done' in out for out in outputs)       # both did some of the work
     assert sum(out.count('trials done') for out in outputs) == 6
     study = load_study(tmp_path / 'study.log')
-    assert len(main.counted_trials(study)) == 6
+    assert len(counted_trials(study)) == 6
     assert all(t.state.is_finished() for t in study.trials)
 
 
@@ -127,8 +133,8 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_its_trial_runs_again(tiny, 
     assert lost.state.name == 'FAIL'
     [rerun] = [t for t in study.trials if t.user_attrs.get('rerun_of') == lost.number]
     assert rerun.params == lost.params and rerun.state.is_finished()
-    assert len(main.counted_trials(study)) == 2
-    assert all(t.state.is_finished() for t in main.counted_trials(study))
+    assert len(counted_trials(study)) == 2
+    assert all(t.state.is_finished() for t in counted_trials(study))
     assert not [f for f in os.listdir(tmp_path) if '.tmp' in f]
 
 
@@ -169,7 +175,7 @@ def test_a_diverging_trial_fails_and_the_study_goes_on(tiny, tmp_path, monkeypat
     study = load_study(tmp_path / 'study.log')
     assert [t.state.name for t in study.trials] == ['COMPLETE', 'FAIL', 'COMPLETE']
     assert 'training diverged at env step' in study.trials[1].user_attrs['failure']
-    assert len(main.counted_trials(study)) == 3       # a diverged trial uses up the budget
+    assert len(counted_trials(study)) == 3       # a diverged trial uses up the budget
     assert 'Trial 1: FAILED (training diverged at env step' in capsys.readouterr().out
 
 
@@ -197,7 +203,7 @@ def test_two_workers_on_postgresql_run_exactly_the_budget(tiny, tmp_path):
     outputs = run_two_workers(args, tmp_path)
     assert sum(out.count('trials done') for out in outputs) == 4
     study = load_study(url, name)
-    assert len(main.counted_trials(study)) == 4
+    assert len(counted_trials(study)) == 4
     assert all(t.state.is_finished() for t in study.trials)
 
 

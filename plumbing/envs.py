@@ -1,0 +1,259 @@
+"""The environments: gymnasium's envs with the wrappers a run needs, and MountainCar-v0's cars
+as numpy arrays (the vector env), both behind one interface.
+
+make_envs(n, ...) gives either a MountainCarVector or a GymnasiumEnvs; both have
+reset(seeds), step(actions, which=None) -> observations, rewards, terminated, truncated, env
+steps, reset_one(i), state(i) / restore(i, saved) for checkpoints, and close().
+"""
+import os
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+# POLICY='cnn' sees this many of the env's last rendered frames, stacked.
+FRAME_STACK = 2
+
+
+def make_env(env_id, frames=False, action_repeat=1, **kwargs):
+    """gym.make, each action held for action_repeat steps (ActionRepeat), and for continuous
+    actions a wrapper that clips them to the action space: a Gaussian's sample can fall outside
+    it, and MountainCarContinuous charges its energy penalty on the action as given.
+    frames=True: the observations are the env's rendered frames (POLICY='cnn'), see
+    FrameObservation. kwargs go to gym.make: max_episode_steps (-1: no time limit), render_mode."""
+    if frames:
+        kwargs['render_mode'] = 'rgb_array'
+    if kwargs.get('render_mode') == 'rgb_array':
+        # rgb_array frames need no window: SDL's dummy driver stops pygame looking for a display
+        os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')
+    env = ActionRepeat(gym.make(env_id, **kwargs), action_repeat)
+    if frames:
+        return gym.wrappers.FrameStackObservation(FrameObservation(env), FRAME_STACK)
+    if isinstance(env.action_space, gym.spaces.Box):
+        env = gym.wrappers.ClipAction(env)
+    return env
+
+
+class ActionRepeat(gym.Wrapper):
+    """One step of the agent is `repeat` steps of the env with the same action (fewer if the
+    episode ends first), their rewards summed; info['env_steps'] says how many it took.
+
+    This is ACTION_REPEAT (the article chose a new action every step). MountainCar's car moves
+    little in a step and good policies push the same way for dozens of steps, so holding each
+    action for 8 loses little (benchmarks/fixed_policies.py) and turns an episode of ~105 steps
+    into ~14 actions: an eighth of the forward passes and of the rows an update learns from,
+    and a return whose credit reaches back over an eighth of the steps. It is frame skipping,
+    as DQN's Atari agents acted on every 4th frame. The env itself is untouched: its time limit
+    and reward count every env step, so a return is still the sum of the env's rewards.
+    film: a list that, when given, gets each env step's rendered frame (a video shows them all).
+    """
+
+    def __init__(self, env, repeat):
+        super().__init__(env)
+        self.repeat = repeat
+        self.film = None
+
+    def step(self, action):
+        total = 0.0
+        for steps in range(1, self.repeat + 1):
+            observation, reward, terminated, truncated, info = self.env.step(action)
+            total += reward
+            if self.film is not None:
+                self.film.append(self.env.render())
+            if terminated or truncated:
+                break
+        return observation, total, terminated, truncated, {**info, 'env_steps': steps}
+
+
+class FrameObservation(gym.ObservationWrapper):
+    """The observation is the env's own rendered frame (600x400 RGB), in gray and 8 times
+    smaller (75x50, each pixel the mean of an 8x8 block, so a move of a fraction of a pixel
+    still changes it), inverted so that the background is 0 and the car, the track and the
+    flag are bright. FrameStackObservation then stacks the last FRAME_STACK of them."""
+    BLOCK = 8
+
+    def __init__(self, env):
+        super().__init__(env)
+        shape = (env.unwrapped.screen_height // self.BLOCK, env.unwrapped.screen_width // self.BLOCK)
+        self.observation_space = gym.spaces.Box(0, 255, shape, dtype=np.uint8)
+
+    def observation(self, observation):
+        # the track and the car are gray: one channel will do
+        gray = self.env.render()[..., 1].astype(np.uint16)
+        h, w, b = *self.observation_space.shape, self.BLOCK
+        rows = gray.reshape(h, b, w * b).sum(axis=1)        # the sum of each band of 8 rows ...
+        blocks = rows.reshape(h, w, b).sum(axis=2)          # ... and of 8 columns in each band
+        return 255 - (blocks // b ** 2).astype(np.uint8)
+
+
+def make_envs(n, env_id, frames=False, action_repeat=1, vector=False, **kwargs):
+    """n envs of env_id behind one interface (reset, step, reset_one): a MountainCarVector where
+    vector=True and it can stand in for env_id, else n gymnasium envs (GymnasiumEnvs).
+    kwargs go to gym.make: max_episode_steps (-1: no time limit), render_mode, ..."""
+    if vector and env_id == MountainCarVector.ENV_ID and not frames and not kwargs.get('render_mode'):
+        return MountainCarVector(n, kwargs.get('max_episode_steps'), action_repeat)
+    return GymnasiumEnvs([make_env(env_id, frames, action_repeat, **kwargs) for _ in range(n)])
+
+
+def action_dim(action_space):
+    return action_space.shape[0] if isinstance(action_space, gym.spaces.Box) else int(action_space.n)
+
+
+class GymnasiumEnvs:
+    """Gymnasium envs, stepped one after another: any env, its rendered frames included."""
+
+    def __init__(self, envs):
+        self.envs = envs
+        self.observation_space, self.action_space = envs[0].observation_space, envs[0].action_space
+
+    def __len__(self):
+        return len(self.envs)
+
+    def reset(self, seeds):
+        """Starts every env on its seed; returns their observations."""
+        return np.stack([env.reset(seed=seed)[0] for env, seed in zip(self.envs, seeds)])
+
+    def reset_one(self, i):
+        """Starts env i's next episode (its generator draws the start); returns its observation."""
+        return self.envs[i].reset()[0]
+
+    def step(self, actions, which=None):
+        """One step of the agent (ActionRepeat's env steps) in envs `which` (default: all), one
+        action each: their observations, rewards, terminated, truncated, and env steps taken."""
+        which = range(len(self.envs)) if which is None else which
+        # plain ints (or lists of floats) step gymnasium's envs faster than numpy scalars
+        steps = [self.envs[i].step(action) for i, action in zip(which, actions.tolist())]
+        observations, rewards, terminated, truncated, infos = zip(*steps)
+        return (np.stack(observations), np.array(rewards), np.array(terminated),
+                np.array(truncated), np.array([info['env_steps'] for info in infos]))
+
+    def state(self, i):
+        return env_state(self.envs[i])
+
+    def restore(self, i, saved):
+        restore_env_state(self.envs[i], saved)
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
+class MountainCarVector:
+    """VECTOR_ENV: MountainCar-v0's cars as numpy arrays, all stepped by one array operation:
+    gymnasium's own physics (MountainCarEnv.step, its constants read from it), the floats added
+    in its order so that every car lands on the bits gymnasium's env gives, with its time limit,
+    ActionRepeat's held actions and each car's own generator for its starts, seeded as gymnasium
+    seeds it (tests/test_envs.py checks all of it against gymnasium's envs). A run is the same to
+    the last bit either way, and its collection takes a third of the time: each gymnasium step
+    is a few Python calls through its wrappers, and those calls, not the physics, were most of
+    a training step (benchmarks/README.md: where_time_goes). Gymnasium's CartPole has such a
+    vector env of its own; MountainCar has none. The rendered frames of POLICY='cnn' and the
+    video need gymnasium's env."""
+    ENV_ID = 'MountainCar-v0'
+
+    def __init__(self, n, max_episode_steps=None, action_repeat=1):
+        self.car = gym.make(self.ENV_ID).unwrapped     # for its constants and spaces only
+        self.observation_space, self.action_space = self.car.observation_space, self.car.action_space
+        if max_episode_steps is None:
+            max_episode_steps = gym.spec(self.ENV_ID).max_episode_steps
+        self.time_limit = None if max_episode_steps == -1 else max_episode_steps
+        self.repeat = action_repeat
+        self.position, self.velocity = np.zeros(n), np.zeros(n)
+        self.elapsed_steps = np.zeros(n, dtype=np.int64)    # as gymnasium's TimeLimit counts them
+        self.rngs = [None] * n
+
+    def __len__(self):
+        return len(self.position)
+
+    def reset(self, seeds):
+        for i, seed in enumerate(seeds):
+            self.rngs[i] = gym.utils.seeding.np_random(seed)[0]   # as env.reset(seed=seed) seeds
+        return np.stack([self.reset_one(i) for i in range(len(self))])
+
+    def reset_one(self, i):
+        # MountainCarEnv.reset: at rest, somewhere in the valley
+        self.position[i], self.velocity[i] = self.rngs[i].uniform(low=-0.6, high=-0.4), 0.0
+        self.elapsed_steps[i] = 0
+        return self.observations([i])[0]
+
+    def observations(self, which):
+        return np.stack([self.position[which], self.velocity[which]], axis=1).astype(np.float32)
+
+    def step(self, actions, which=None):
+        """As GymnasiumEnvs.step: one step of the agent for cars `which` (default: all)."""
+        which = np.arange(len(self)) if which is None else np.asarray(which)
+        actions = np.asarray(actions)
+        position, velocity = self.position[which], self.velocity[which]
+        elapsed = self.elapsed_steps[which]
+        running = np.ones(len(which), dtype=bool)      # cars whose episode has not ended
+        terminated, truncated = np.zeros_like(running), np.zeros_like(running)
+        env_steps = np.zeros(len(which), dtype=np.int64)
+        for _ in range(self.repeat):
+            moved_position, moved_velocity, at_goal = car_step(self.car, position, velocity, actions)
+            position = np.where(running, moved_position, position)   # an ended car stays put
+            velocity = np.where(running, moved_velocity, velocity)
+            env_steps += running
+            elapsed += running
+            terminated |= running & at_goal
+            if self.time_limit is not None:
+                truncated |= running & (elapsed >= self.time_limit)
+            running &= ~(terminated | truncated)
+            if not running.any():
+                break
+        self.position[which], self.velocity[which], self.elapsed_steps[which] = position, velocity, elapsed
+        # every env step's reward is -1
+        return self.observations(which), -env_steps.astype(np.float64), terminated, truncated, env_steps
+
+    def state(self, i):
+        """The dict env_state gives for a gymnasium env: a checkpoint holds the same either way."""
+        return {'state': torch.tensor([self.position[i], self.velocity[i]], dtype=torch.float64),
+                'elapsed_steps': None if self.time_limit is None else int(self.elapsed_steps[i]),
+                'rng': self.rngs[i].bit_generator.state}
+
+    def restore(self, i, saved):
+        self.position[i], self.velocity[i] = saved['state'].tolist()
+        self.elapsed_steps[i] = saved['elapsed_steps'] or 0
+        self.rngs[i] = np.random.Generator(np.random.PCG64())
+        self.rngs[i].bit_generator.state = saved['rng']
+
+    def close(self):
+        self.car.close()
+
+
+def car_step(car, position, velocity, action):
+    """MountainCarEnv.step for arrays of cars (car: the env, for its constants): the new
+    positions and velocities, and which cars reached the flag (gymnasium's `terminated`). Its
+    floats are added in the same order, so that a car lands on the same bits. np.cos where
+    gymnasium calls math.cos: the same bits on this project's machine (tests/test_envs.py checks
+    3,000 states); a platform whose numpy rounds a cosine otherwise fails that test."""
+    velocity = velocity + ((action - 1) * car.force + np.cos(3 * position) * (-car.gravity))
+    velocity = np.clip(velocity, -car.max_speed, car.max_speed)
+    position = np.clip(position + velocity, car.min_position, car.max_position)
+    velocity = np.where((position == car.min_position) & (velocity < 0), 0.0, velocity)
+    return position, velocity, (position >= car.goal_position) & (velocity >= car.goal_velocity)
+
+
+def env_state(env):
+    """A MountainCar env's state (position, velocity), its time limit's step count, and the
+    random generator its next reset draws from."""
+    limit = wrapper(env, gym.wrappers.TimeLimit)   # None where TRAIN_TIME_LIMIT=None
+    return {'state': torch.from_numpy(np.array(env.unwrapped.state, dtype=np.float64)),
+            'elapsed_steps': None if limit is None else limit._elapsed_steps,
+            'rng': env.unwrapped.np_random.bit_generator.state}
+
+
+def restore_env_state(env, saved):
+    env.reset()          # gymnasium steps an env only after a reset; then its state is put back
+    env.unwrapped.state = saved['state'].numpy().copy()
+    if saved['elapsed_steps'] is not None:
+        wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps = saved['elapsed_steps']
+    env.unwrapped.np_random.bit_generator.state = saved['rng']
+
+
+def wrapper(env, cls):
+    """The wrapper of class cls in env's stack of wrappers, or None."""
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, cls):
+            return env
+        env = env.env
+    return None

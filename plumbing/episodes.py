@@ -1,0 +1,52 @@
+"""An episode in progress, recorded step by step as packed numbers."""
+import array
+
+import numpy as np
+import torch
+
+
+class EpisodeRecorder:
+    """The steps of one episode in progress, kept as packed numbers (float32 features, or uint8
+    pixels; no Python object per step), so that an episode of tens of thousands of steps costs
+    kilobytes, not megabytes."""
+    RECORDED = ('observations', 'actions', 'rewards', 'sampled_by')
+
+    def __init__(self, observation_space, continuous=False, action_repeat=1):
+        self.observation_space = observation_space
+        self.continuous = continuous
+        self.action_repeat = action_repeat
+        # a state is float32 features; a stack of frames (POLICY='cnn'), uint8 pixels
+        self.observations = array.array('B' if observation_space.dtype == np.uint8 else 'f')
+        self.actions = array.array('f' if continuous else 'q')
+        self.rewards = array.array('f')
+        self.sampled_by = array.array('i')
+        # a discrete action is one int; a continuous one, a list of floats
+        self.add_action = self.actions.extend if continuous else self.actions.append
+
+    def add(self, observation, action, reward, sampled_by):
+        self.observations.frombytes(observation.tobytes())   # the features or pixels, as they are
+        self.add_action(action)
+        self.rewards.append(reward)
+        self.sampled_by.append(sampled_by)
+
+    def finish(self, last_env_steps):
+        """The episode's arrays, as main.Episode takes them; it ended last_env_steps into its
+        last action's ACTION_REPEAT."""
+        if self.continuous:
+            actions = np.frombuffer(self.actions, dtype=np.float32).reshape(len(self.rewards), -1)
+        else:
+            actions = np.frombuffer(self.actions, dtype=np.int64)
+        return {'observations': np.frombuffer(self.observations, dtype=self.observation_space.dtype)
+                .reshape(-1, *self.observation_space.shape),
+                'actions': actions,
+                'rewards': np.frombuffer(self.rewards, dtype=np.float32),
+                'sampled_by': np.frombuffer(self.sampled_by, dtype=np.int32),
+                'env_steps': (len(self.rewards) - 1) * self.action_repeat + last_env_steps}
+
+    def state(self):
+        """The steps so far, as tensors a checkpoint can hold."""
+        return {name: torch.from_numpy(np.array(getattr(self, name))) for name in self.RECORDED}
+
+    def restore(self, saved):
+        for name in self.RECORDED:
+            getattr(self, name).frombytes(saved[name].numpy().tobytes())

@@ -1,0 +1,222 @@
+"""Files: writes that never leave half a file, paths checked before any work, a lock that keeps a
+second run off a run's files, the params file, and the video file.
+
+A checkpoint's contents are in checkpoints.py; the training log's in training_log.py.
+"""
+import contextlib
+import os
+import pickle
+import re
+import shutil
+import signal
+import threading
+
+import numpy as np
+
+from plumbing.command_line import OPTIONAL_FLAGS
+from plumbing.errors import UsageError
+
+try:
+    import fcntl
+except ImportError:      # Windows
+    fcntl = None
+
+# The flags that name a file (STORAGE too, where it is a journal file's path).
+PATH_FLAGS = ('MODEL_PATH', 'PARAMS_PATH', 'VIDEO_PATH', 'LOG_PATH', 'CURVE_PATH', 'STORAGE')
+
+
+# --- writing a file whole, or not at all -----------------------------------------------------
+
+def atomic_write(path, write, by_name=False):
+    """Writes path through a temporary file in the same folder, then renames it into place:
+    a failed write never leaves a half-written file, nor harms the old one. Ctrl-C waits until
+    the file is in place (torch.save interrupted midway fails with an error of its own).
+    write(f) gets the open temporary file, or with by_name=True its path."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    root, ext = os.path.splitext(os.path.basename(path))
+    tmp_path = os.path.join(folder, f".{root}.tmp{os.getpid()}{ext}")
+    with ctrl_c_held_back():
+        try:
+            if by_name:
+                write(tmp_path)
+            else:
+                with open(tmp_path, 'wb') as f:
+                    write(f)
+            os.replace(tmp_path, path)
+        finally:
+            if os.path.exists(tmp_path):
+                os.remove(tmp_path)
+
+
+@contextlib.contextmanager
+def ctrl_c_held_back():
+    """Holds a Ctrl-C (SIGINT) back until the block is done, then delivers it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield            # signals reach the main thread only
+        return
+    received = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if received:
+            signal.raise_signal(signal.SIGINT)
+
+
+def remove_stale_temporaries(path):
+    """Removes the temporary files that atomic_write left next to path in a run killed while
+    writing (SIGKILL, a power cut): each is named after its writer's process id, and is stale
+    once that process is gone."""
+    folder = os.path.dirname(os.path.abspath(path))
+    root, ext = os.path.splitext(os.path.basename(path))
+    temporary = re.compile(rf"\.{re.escape(root)}\.tmp(\d+){re.escape(ext)}")
+    for name in os.listdir(folder) if os.path.isdir(folder) else []:
+        match = temporary.fullmatch(name)
+        if match and not process_running(int(match[1])):
+            os.remove(os.path.join(folder, name))
+
+
+def process_running(pid):
+    if os.name == 'nt':
+        return True       # os.kill(pid, 0) would end the process on Windows: keep its files
+    try:
+        os.kill(pid, 0)   # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True       # it exists, and is someone else's
+    return True
+
+
+# --- paths checked before any work -----------------------------------------------------------
+
+def check_path(flag, path):
+    """Refuses a path that names a folder: a file is wanted there."""
+    if os.path.isdir(path):
+        raise UsageError(f"{flag}={path}: is a folder; give the path of a file (in it, or elsewhere)")
+
+
+def check_writable(flag, path):
+    """Refuses a path whose folder cannot be made or written, or a disk nearly full, without
+    creating anything (atomic_write makes the folder when it first writes)."""
+    folder = existing = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not (os.path.isdir(existing) and os.access(existing, os.W_OK | os.X_OK)):
+        raise UsageError(f"{flag}={path}: cannot write in {folder} ({existing} is not a writable "
+                         f"folder); choose another path")
+    if shutil.disk_usage(existing).free < 16 * 2 ** 20:
+        raise UsageError(f"{flag}={path}: the disk of {existing} has less than 16 MiB free")
+
+
+# --- one run at a time on a file -------------------------------------------------------------
+
+@contextlib.contextmanager
+def held_for_writing(paths):
+    """Holds each of paths ({flag: path}) for this process while the block runs: an OS lock on a
+    file beside it (.NAME.lock, holding this process's id, removed at the end). A second run that
+    would write one of them is refused before it does anything, with the holder's process id;
+    reading the files is never blocked. The OS drops a lock when its process ends, however it
+    ends, so a killed run leaves at most a lock file that nobody holds, which refuses no one.
+    (Without fcntl, on Windows, nothing is held.)"""
+    with contextlib.ExitStack() as held:
+        for flag, path in paths.items():
+            held.enter_context(lock_beside(flag, path))
+        yield
+
+
+@contextlib.contextmanager
+def lock_beside(flag, path):
+    if fcntl is None:
+        yield
+        return
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    lock_path = os.path.join(folder, f".{os.path.basename(path)}.lock")
+    while True:
+        lock = open(lock_path, 'a+')
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            lock.seek(0)
+            holder = lock.read().strip() or 'unknown'
+            lock.close()
+            raise UsageError(f"{flag}={path}: another run (process {holder}) is writing it; wait "
+                             f"for it to end, or give this run another {flag}") from None
+        if is_the_file_at(lock, lock_path):
+            break
+        lock.close()      # its holder removed it as we opened it: take the one there now
+    try:
+        lock.truncate(0)
+        lock.write(str(os.getpid()))
+        lock.flush()
+        yield
+    finally:
+        os.remove(lock_path)   # while still held, so that no other run holds this file
+        lock.close()           # drops the lock
+
+
+def is_the_file_at(f, path):
+    try:
+        return os.path.samestat(os.fstat(f.fileno()), os.stat(path))
+    except FileNotFoundError:
+        return False
+
+
+# --- the params file -------------------------------------------------------------------------
+
+class RefuseEveryClass(pickle.Unpickler):
+    """A params file holds a dict of numbers; a pickle that names any class could run code."""
+
+    def find_class(self, module, name):
+        raise pickle.UnpicklingError(f"refused to load {module}.{name}")
+
+
+def load_params(path, config, check_config):
+    """The tuned flags in a params file, e.g. {'LEARNING_RATE': 0.001, 'NUM_ENVS': 8}, checked
+    against config: each must be a flag, of the flag's type, and pass check_config."""
+    if not os.path.isfile(path):
+        raise UsageError(f"PARAMS_PATH={path}: no such file; write one with FINETUNE=True")
+    try:
+        with open(path, 'rb') as f:
+            params = RefuseEveryClass(f).load()
+    except Exception as e:
+        raise UsageError(f"PARAMS_PATH={path}: not a params file ({e})") from None
+    if not isinstance(params, dict):
+        raise UsageError(f"PARAMS_PATH={path}: expected a dict of flag names and values")
+    for name, value in params.items():
+        kind = OPTIONAL_FLAGS.get(name, type(config.get(name)))
+        if kind not in (int, float):
+            raise UsageError(f"PARAMS_PATH={path}: {name!r} is not a numeric flag (a params file "
+                             "maps flag names to values; write a new one with FINETUNE=True)")
+        if isinstance(value, bool) or not isinstance(value, int if kind is int else (int, float)):
+            raise UsageError(f"PARAMS_PATH={path}: {name}={value!r}: must be "
+                             + ('an integer' if kind is int else 'a number'))
+    try:
+        check_config({**config, **params})
+    except UsageError as e:
+        raise UsageError(f"PARAMS_PATH={path}: {e}") from None
+    return params
+
+
+def save_params_file(path, params):
+    """params as a plain dict of flag names and Python ints and floats."""
+    plain = {name: int(v) if isinstance(v, (int, np.integer)) else float(v) for name, v in params.items()}
+    atomic_write(path, lambda f: pickle.dump(plain, f))
+
+
+# --- the video -------------------------------------------------------------------------------
+
+def write_video(path, frames, fps):
+    """frames (600x400 RGB arrays) as an mp4 with imageio, or for a path ending in .gif a looping
+    GIF of every other frame at half size (the README's car)."""
+    import imageio.v2 as imageio  # imported here: only a run that records needs ffmpeg
+
+    def write(tmp_path):
+        if path.endswith('.gif'):
+            imageio.mimwrite(tmp_path, [f[::2, ::2] for f in frames[::2]], duration=2000 / fps, loop=0)
+        else:   # macro_block_size=1 keeps the 600x400 frames as they are (ffmpeg would resize them)
+            imageio.mimwrite(tmp_path, frames, fps=fps, macro_block_size=1)
+    atomic_write(path, write, by_name=True)

@@ -1,0 +1,57 @@
+"""The checks a run makes before any work that need more than the flags: the screen, the files
+it will read, and the files it will write. check_config (command_line.py) has seen the flags."""
+import os
+import sys
+
+from plumbing import checkpoints
+from plumbing.errors import UsageError
+from plumbing.files import (PATH_FLAGS, check_path, check_writable, load_params,
+                            remove_stale_temporaries)
+
+
+def check_before_any_work(config, check_config):
+    """Refuses, before any work, what check_config cannot see: a missing display, a path flag
+    that names a folder, files this run will read that are not what they should be, and files it
+    will write that cannot be. Removes the temporary files of killed writes."""
+    if config['RENDER_MODE'] == 'human' and not has_display():
+        raise UsageError("RENDER_MODE=human: no display here (no DISPLAY or WAYLAND_DISPLAY, or "
+                         "SDL_VIDEODRIVER=dummy); use RENDER_MODE=None and watch the video at VIDEO_PATH")
+    for flag in PATH_FLAGS:
+        if config[flag] is not None and (flag != 'STORAGE' or config[flag].endswith('.log')):
+            check_path(flag, config[flag])
+    if (not config['TRAIN'] and not config['FINETUNE']) or config['RESUME']:
+        saved = checkpoints.read(config['MODEL_PATH'])
+        if config['RENDER_MODE'] == 'human' and saved.get('policy_class') == 'CNNPolicyNetwork':
+            raise UsageError("RENDER_MODE=human: a CNNPolicyNetwork renders its frames off-screen; "
+                             "watch the video at VIDEO_PATH")
+    if config['LOAD_PARAMS'] and not config['FINETUNE']:
+        load_params(config['PARAMS_PATH'], config, check_config)
+    for flag in written_flags(config):
+        check_writable(flag, config[flag])
+        remove_stale_temporaries(config[flag])
+
+
+def written_flags(config):
+    """The flags naming the files this run writes (the study's plots aside)."""
+    writes = {'MODEL_PATH': config['TRAIN'] and config['SAVE_MODEL'],
+              'LOG_PATH': config['TRAIN'] and config['LOG_PATH'] is not None,
+              'CURVE_PATH': config['TRAIN'] and config['CURVE_PATH'] is not None,
+              'VIDEO_PATH': config['SAVE_VIDEO'], 'PARAMS_PATH': config['FINETUNE'],
+              'STORAGE': config['FINETUNE'] and config['STORAGE'].endswith('.log')}
+    return [flag for flag, on in writes.items() if on]
+
+
+def training_files(config):
+    """{flag: path} of the files a training run writes as it goes, which no second run may
+    write at the same time: the checkpoint, the log and the curve."""
+    return {flag: config[flag] for flag in written_flags(config)
+            if flag in ('MODEL_PATH', 'LOG_PATH', 'CURVE_PATH')}
+
+
+def has_display():
+    """Whether a window can open: pygame on Linux needs an X or Wayland display."""
+    if os.environ.get('SDL_VIDEODRIVER') in ('dummy', 'offscreen'):
+        return False
+    if sys.platform.startswith('linux'):
+        return bool(os.environ.get('DISPLAY') or os.environ.get('WAYLAND_DISPLAY'))
+    return True

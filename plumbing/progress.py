@@ -1,0 +1,149 @@
+"""What a person sees: a line per evaluation and, on a terminal, a live bar under the lines;
+Ctrl-C, which stops a run between two updates; and the summary at the end of a run."""
+import contextlib
+import signal
+import sys
+import threading
+
+import numpy as np
+import torch
+
+from plumbing.envs import make_env
+
+
+class Progress:
+    """What long work shows as it goes. On a terminal: a live tqdm bar (training: env steps
+    against the budget, steps/s, the latest evaluation and its success rate; a study: trials,
+    the best so far) under the lines it prints. Elsewhere (a log file, CI): the lines only.
+    quiet: nothing at all."""
+
+    def __init__(self, total, done, quiet, unit='step'):
+        self.quiet, self.done = quiet, done
+        self.bar = None
+        if not quiet and sys.stdout.isatty():
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, initial=done, unit=unit, unit_scale=unit == 'step',
+                            dynamic_ncols=True, leave=False)
+
+    def update(self, done, **figures):
+        """done so far, and figures to show beside the bar (e.g. eval='-104.2')."""
+        if self.bar is not None:
+            if figures:
+                self.bar.set_postfix(figures, refresh=False)
+            self.bar.update(done - self.done)
+        self.done = done
+
+    def print(self, line):
+        if self.quiet:
+            return
+        if self.bar is not None:
+            self.bar.write(line)
+        else:
+            print(line, flush=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def episode_means(episodes):
+    """The mean return and length (env steps) of finished episodes, and the share that
+    reached the goal."""
+    if not episodes:
+        return float('nan'), float('nan'), float('nan')
+    return (float(np.mean([e.rewards.sum() for e in episodes])),
+            float(np.mean([e.env_steps for e in episodes])),
+            float(np.mean([e.terminated for e in episodes])))
+
+
+def progress_line(record, episodes, steps_per_second, stats):
+    mean_return, length, success = episode_means(episodes)
+    return (f"steps {record['env_steps']:>10,} | episodes {record['episode']:>6,} | "
+            f"return {mean_return:8.1f} | length {length:7.0f} | "
+            f"success {success:4.0%} | entropy {stats['entropy']:4.2f} | lag {stats['lag']:4.1f} | "
+            f"{steps_per_second:7,.0f} steps/s | {record['seconds']:6.1f} s | "
+            + (f"eval {record['mean']:7.1f} +- {record['std']:5.1f} ({record['success']:4.0%})"
+               if record['complete'] else f"eval below {record['mean']:.1f}, given up"))
+
+
+@contextlib.contextmanager
+def ctrl_c_deferred(progress):
+    """A first Ctrl-C (SIGINT) only sets a flag, which the training loop reads between two
+    updates (it saves the checkpoint there and stops); a second one stops at once, and
+    MODEL_PATH keeps the last checkpoint. Yields the flag, a list that is empty until then."""
+    if threading.current_thread() is not threading.main_thread():
+        yield []         # signals reach the main thread only
+        return
+    pressed = []
+
+    def handler(signum, frame):
+        if pressed:
+            raise KeyboardInterrupt
+        pressed.append(signum)
+        progress.print("Ctrl-C: stopping after this update (Ctrl-C again: at once, without saving)")
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield pressed
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def training_line(config):
+    """What a training run says before it starts."""
+    return (f"Training on {config['NUM_ENVS']} x {config['ENV_ID']} "
+            f"(training time limit {config['TRAIN_TIME_LIMIT']} steps, each action held for "
+            f"{config['ACTION_REPEAT']} steps), an update per {config['EPISODES_PER_UPDATE']} episodes"
+            + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
+
+
+def verdict(result, threshold):
+    return "meets" if result['mean'] >= threshold else "does NOT meet"
+
+
+def verdict_line(result, config, threshold):
+    """The final evaluation (result, on the test seeds) against the env's threshold."""
+    return (f"Evaluation: greedy mean return {result['mean']:.2f} +- {result['std']:.2f} over "
+            f"{config['EVAL_EPISODES']} episodes (seeds {config['TEST_SEED']}..."
+            f"{config['TEST_SEED'] + config['EVAL_EPISODES'] - 1}), success {result['success']:.0%}: "
+            f"{verdict(result, threshold)} the {config['ENV_ID']} threshold of {threshold:g}")
+
+
+@torch.inference_mode()
+def show_episodes(policy_network, env_id, n_episodes, first_seed, device='cpu'):
+    """RENDER_MODE='human': greedy episodes in a window."""
+    env = make_env(env_id, action_repeat=policy_network.action_repeat, render_mode='human')
+    for k in range(n_episodes):
+        observation, _ = env.reset(seed=first_seed + k)
+        policy_network.start(1)
+        done, total = False, 0.0
+        while not done:
+            state = torch.as_tensor(observation[None], dtype=torch.float32, device=device)
+            action = policy_network.greedy(state).cpu().numpy()[0]
+            observation, reward, terminated, truncated, _ = env.step(action)
+            total += reward
+            done = terminated or truncated
+        print(f"Shown episode {k}: return {total:.0f}")
+    env.close()
+
+
+def print_summary(config, file_flags, summary, files, policy_name, threshold):
+    """The run in a few lines: what was trained, how long, how well, and the files written."""
+    changed = [f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+               for k, v in config.items() if k in file_flags and v != file_flags[k]]
+    result = summary['evaluation']
+    print("Summary:")
+    print(f"  {'trained' if config['TRAIN'] else 'evaluated'} {policy_name} on {config['ENV_ID']}; "
+          f"flags changed: {', '.join(changed) or 'none'}")
+    if config['TRAIN']:
+        resumed = summary['env_steps'] - summary['env_steps_this_run']
+        print(f"  {summary['env_steps_this_run']:,} env steps in {summary['train_seconds']:.0f} s of "
+              f"training" + (f", {summary['env_steps']:,} with the run it resumed" if resumed else ""))
+    print(f"  greedy mean return {result['mean']:.2f} over {len(result['returns'])} test episodes: "
+          f"{verdict(result, threshold)} the threshold of {threshold:g}")
+    print(f"  files written: {', '.join(files) or 'none'}")

@@ -1,0 +1,210 @@
+"""The Optuna study's plumbing: its storage (a journal file, or PostgreSQL), its budget of trials
+shared by every worker, the heartbeat that reruns a killed worker's trial, and its plots.
+
+Optimizer (main.py, the article's 4.4) holds the search space, the objective and the pruner's
+settings; this module keeps the study going around them.
+"""
+import json
+import os
+import re
+import time
+import warnings
+
+import optuna
+import optuna.storages.journal
+from optuna.trial import TrialState
+
+from plumbing.command_line import format_flags, hide_password
+from plumbing.errors import TrainingDiverged, UsageError
+from plumbing.files import atomic_write
+from plumbing.progress import Progress
+
+
+class StudyFull(Exception):
+    """Raised by a trial that started after the study already held FINETUNE_TRIALS trials."""
+    reason = 'started past the budget of trials'
+
+
+def open_study(config, pruner, search_space):
+    """The study STUDY_NAME in STORAGE, created if new with the flags as given as its first
+    trial (so the study measures the defaults beside what it finds)."""
+    storage = config['STORAGE']
+    for attempt in range(3):
+        try:
+            backend = make_storage(storage)
+            # reads it whole: a garbage file fails here, untouched
+            names = [s.study_name for s in backend.get_all_studies()]
+            if config['STUDY_NAME'] in names:     # loaded, not created again: create_study would
+                study = optuna.load_study(study_name=config['STUDY_NAME'], storage=backend,
+                                          pruner=pruner)    # append an entry to the journal
+            else:
+                study = optuna.create_study(study_name=config['STUDY_NAME'], storage=backend,
+                                            direction='maximize', load_if_exists=True, pruner=pruner)
+            trials = study.trials
+            break
+        except Exception as e:    # a storage that is not one is the user's input, not our bug
+            error = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+            # Workers started together on a new database race to create its tables: the
+            # loser's error goes away when it tries again. A journal file fails the same twice.
+            if storage.endswith('.log') or attempt == 2:
+                raise UsageError(f"STORAGE={hide_password(storage)}: cannot open the study "
+                                 f"({error})") from None
+            time.sleep(1)
+    if not trials and in_search_space(config, search_space):
+        study.enqueue_trial({name: config[name] for name in search_space},
+                            user_attrs={'the flags as given': True}, skip_if_exists=True)
+    return study
+
+
+def make_storage(storage):
+    if storage.endswith('.log'):
+        check_journal_file(storage)
+        os.makedirs(os.path.dirname(os.path.abspath(storage)), exist_ok=True)
+        return optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
+    # SQLAlchemy reads postgresql:// as psycopg 3; the driver we install is psycopg2
+    return optuna.storages.RDBStorage(re.sub(r'^postgresql://', 'postgresql+psycopg2://', storage))
+
+
+def check_journal_file(path):
+    """Optuna skips a journal's unreadable last line (a write cut short by a kill), so a file of
+    one line of anything would pass for an empty journal, and the study would write into it."""
+    if not os.path.isfile(path) or os.path.getsize(path) == 0:
+        return
+    with open(path, 'rb') as f:
+        first_line = f.readline()
+    try:
+        is_journal = 'op_code' in json.loads(first_line)
+    except (ValueError, TypeError):
+        is_journal = False
+    if not is_journal:
+        raise ValueError("not an Optuna journal file (its first line is not a journal entry)")
+
+
+def in_search_space(config, search_space):
+    def inside(name, space):
+        value = config[name]
+        return value in space if isinstance(space, list) else space[0] <= value <= space[1]
+    return all(inside(name, space) for name, space in search_space.items())
+
+
+def run_until_full(study, objective, n_trials, config):
+    """Runs trials of objective, one at a time, until the study holds n_trials (this worker's and
+    every other's: Optuna's own n_trials counts one worker's), with a line for each trial and,
+    on a terminal, a bar of the study's trials."""
+    started, finished_at_start = time.time(), len(finished_trials(study))
+    print(f"Optimizing hyperparameters: study '{config['STUDY_NAME']}' in {config['STORAGE']}, "
+          f"{n_trials} trials of {config['FINETUNE_SEEDS']} x {config['FINETUNE_STEPS']:,} "
+          f"steps; {len(counted_trials(study))} there already", flush=True)
+
+    def after_trial(study, trial):
+        lines = trial_lines(study, trial, n_trials, started, finished_at_start)
+        if lines is not None:
+            progress.print(lines)
+            best = best_trial(study)
+            progress.update(len(finished_trials(study)), **({'best': f"{best.value:.1f}"} if best else {}))
+    with Progress(n_trials, finished_at_start, quiet=False, unit='trial') as progress:
+        while True:
+            rerun_lost_trials(study, config['HEARTBEAT_SECONDS'])
+            # A queued trial (a lost one queued again) counts toward the budget, so the study is
+            # full only once no trial is left waiting to run.
+            waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+            if len(counted_trials(study)) >= n_trials and not waiting:
+                break
+            study.optimize(objective, n_trials=1, catch=(TrainingDiverged, StudyFull),
+                           callbacks=[after_trial])
+    running = [t.number for t in study.get_trials(states=(TrialState.RUNNING,))]
+    print(f"The study holds its {n_trials} trials"
+          + (f"; trials {running} are still running in other workers" if running else ""))
+
+
+def refuse_past_the_budget(trial, n_trials):
+    """Two workers that both see n_trials - 1 trials both start one: the later one stops here,
+    so that the study ends with exactly n_trials (its FAIL does not count, see counted_trials)."""
+    earlier = [t for t in counted_trials(trial.study) if t.number < trial.number]
+    if len(earlier) >= n_trials:
+        trial.set_user_attr('failure', StudyFull.reason)
+        raise StudyFull(StudyFull.reason)
+
+
+def counted_trials(study):
+    """The trials that use up FINETUNE_TRIALS: finished, running or queued, and failed by
+    divergence. A trial that failed otherwise (its worker was killed or interrupted) does not
+    count, nor one started past the budget."""
+    return [t for t in study.trials
+            if t.state != TrialState.FAIL or 'diverged' in t.user_attrs.get('failure', '')]
+
+
+def finished_trials(study):
+    return [t for t in counted_trials(study) if t.state.is_finished()]
+
+
+def rerun_lost_trials(study, heartbeat_seconds):
+    """A worker killed by SIGKILL leaves its trial RUNNING for ever. Each trial records the time
+    of its last evaluation (its heartbeat, user attribute 'heartbeat'); one silent for
+    heartbeat_seconds is marked FAIL and queued again with its flags, and the next free worker
+    runs it. (Optuna's own heartbeat exists for database storages only; this one works the same
+    on a journal file and on PostgreSQL.)"""
+    for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        last_heard = trial.user_attrs.get('heartbeat', trial.datetime_start.timestamp())
+        if time.time() - last_heard < heartbeat_seconds:
+            continue
+        try:
+            study.tell(trial.number, state=TrialState.FAIL)
+        except ValueError:
+            continue          # another worker marked it first, and queues it again
+        print(f"Trial {trial.number} was lost (no heartbeat for {heartbeat_seconds:g} s): "
+              f"queued again with its flags", flush=True)
+        study.enqueue_trial(trial.params, user_attrs={'rerun_of': trial.number})
+
+
+def trial_lines(study, trial, n_trials, started, finished_at_start):
+    """Two lines for a finished trial: its flags and outcome; the study's progress and pace since
+    this worker started (at time.time() = started, with finished_at_start trials finished).
+    None for a trial that started past the budget (it did nothing)."""
+    if trial.user_attrs.get('failure') == StudyFull.reason:
+        return None
+    if trial.state == TrialState.COMPLETE:
+        outcome = f"greedy mean return {trial.value:.1f}"
+    elif trial.state == TrialState.PRUNED:
+        outcome = f"pruned at step {max(trial.intermediate_values, default=0):,}"
+    else:
+        outcome = f"FAILED ({trial.user_attrs.get('failure', 'an error')})"
+    finished = len(finished_trials(study))
+    trials_per_minute = (finished - finished_at_start) / max(time.time() - started, 1) * 60
+    best = best_trial(study)
+    label = ' (the flags as given)' if trial.user_attrs.get('the flags as given') else ''
+    return (f"Trial {trial.number}{label}: {outcome} | {format_flags(trial.params)}\n"
+            f"  {finished} of {n_trials} trials done"
+            + (f", best {best.value:.1f} (trial {best.number})" if best else "")
+            + (f", {trials_per_minute:.2f} trials/min, about "
+               f"{(n_trials - finished) / trials_per_minute:.0f} min left" if trials_per_minute > 0 else ""))
+
+
+def best_trial(study):
+    complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
+    return max(complete, key=lambda t: t.value) if complete else None
+
+
+def save_study_plots(study, config):
+    """The optimisation history and the flags' importances, as PNGs next to the study."""
+    import matplotlib               # imported here: only a study needs it
+    matplotlib.use('Agg')           # no display
+    import matplotlib.pyplot as plt
+    from optuna.visualization import matplotlib as plots
+    storage = config['STORAGE']
+    folder = os.path.dirname(storage) if storage.endswith('.log') else os.path.dirname(config['MODEL_PATH'])
+    paths = []
+    complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
+    for kind, plot in (('history', plots.plot_optimization_history),
+                       ('importances', plots.plot_param_importances)):
+        if kind == 'importances' and len(complete) < 2:
+            continue        # importances need at least two finished trials
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')   # the plots are "experimental"; few trials tie
+            figure = plot(study).figure
+        path = os.path.join(folder, f"{config['STUDY_NAME']}-{kind}.png")
+        figure.set_size_inches(8, 5)
+        atomic_write(path, lambda f: figure.savefig(f, format='png', dpi=100, bbox_inches='tight'))
+        plt.close(figure)
+        paths.append(path)
+    return paths
