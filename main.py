@@ -6,16 +6,14 @@ Run:   python main.py                      (train, evaluate, save model/model.pt
        python main.py TRAIN=False          (load model/model.pth and evaluate it)
        python main.py FINETUNE=True        (run or join the Optuna study, then train with its best)
 
-With the flags below, a laptop CPU teaches the car to cross the mountain by the Gym criterion
-(a greedy mean return >= -110 on the standard 200-step env) in a few seconds, and a run stops
-once a stricter mark (-100) is confirmed, in under a minute. The file follows the article's
-sections in order, and each `# %%` line starts a cell: an editor that reads them (VS Code,
-PyCharm, Spyder, jupytext) opens the file as a notebook of the article. Every place where it
-departs from the article's code says why; README.md lists them all. What a real run needs
-besides the algorithm (the command line, the envs, files, the study's storage, progress) is in
-the package plumbing/, which a reader of this file need not open.
+A laptop CPU teaches the car to cross the mountain by the Gym criterion (a greedy mean return
+>= -110 on the standard 200-step env) in seconds, and stops at a confirmed -100 in under a
+minute. The file follows the article's sections in order, each a `# %%` cell (VS Code, PyCharm,
+Spyder and jupytext open it as a notebook). Every departure from the article says why (README.md
+lists them); what a real run needs besides is in the package plumbing/, which you need not open.
 """
 
+import contextlib
 import copy
 import random
 import sys
@@ -30,23 +28,24 @@ import torch.nn as nn
 import torch.optim as optim
 from torch.distributions import Categorical, Independent, Normal
 
+# What a real run needs besides the article: plumbing/__init__.py says which module holds what.
 from plumbing import checkpoints, command_line, files
 from plumbing.command_line import (check_config, flag_names, flag_origin_lines, format_flags,
                                    help_text, plain_config, ran_as_script, script_arguments)
 from plumbing.cpu import onednn, torch_threads
-from plumbing.envs import ActionRepeat, action_dim, make_env, make_envs, wrapper
-from plumbing.episodes import EpisodeRecorder
+from plumbing.envs import ActionRepeat, action_dim, make_env, make_envs, reward_threshold, wrapper
+from plumbing.episodes import EpisodeRecorder, chunks
 from plumbing.errors import TrainingDiverged, UsageError, check_finite
 from plumbing.preflight import check_before_any_work, training_files, written_flags
 from plumbing.progress import Progress, print_summary, show_episodes, training_line, verdict_line
-from plumbing.study import (best_trial, open_study, refuse_past_the_budget, run_until_full,
+from plumbing.study import (best_completed_trial, make_pruner, noting_divergence, open_study,
+                            refuse_past_the_budget, report_to_pruner, run_until_full,
                             save_study_plots)
 from plumbing.training_log import explained_variance, open_training_log
 from plumbing.training_run import TrainingRun
 
 
 # %% 4.1 Setting up the environment and hyperparameters: the flags
-# ==========================================================================================
 # Edit them here, or override any of them for one run:  python main.py NAME=value ...
 # Paths are relative to the working directory (the article's, to main.py's folder).
 
@@ -115,35 +114,32 @@ HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker
 FLAGS = flag_names(globals())
 
 # The variants. Another ENV_ID or POLICY was measured with other values of some flags, written
-# here as FLAG: (its value above, the variant's). A variant sets a flag only while its line above
-# still holds the first value, so an edit of yours always wins; a run prints every flag that is
-# not as the lines above set it, and what set it. The Gaussian, the LSTM and the CNN start from
-# the first Optuna study's flags (the second study tuned the feed-forward policy's, above).
+# FLAG: (its value above, the variant's). A variant sets a flag only while its line above still
+# holds the first value, so an edit of yours always wins; a run prints each flag that is not as
+# the lines above set it, and what set it. All three start from the first Optuna study's flags.
 FIRST_STUDY = {'GAMMA': (0.998, 0.9964), 'LEARNING_RATE': (1.06e-3, 1.26e-3),
                'VALUE_LEARNING_RATE': (9.82e-4, 1.15e-3), 'ENTROPY_COEF': (0.0483, 0.0074),
                'POLICY_AVERAGE': (0.0821, 0.61), 'NUM_ENVS': (8, 4), 'EPISODES_PER_UPDATE': (4, 8),
-               'UPDATE_STEPS': (512, 1024), 'TRAIN_TIME_LIMIT': (5_000, 10_000),
-               'ACTION_REPEAT': (8, 4)}
-STOP_AT_MINUS_105 = {'STOP_RETURN': (-100.0, -105.0), 'CONFIRM_EPISODES': (1000, 500)}
-TWENTY_MINUTES = {'MAX_TRAIN_SECONDS': (540.0, 1200.0)}
+               'UPDATE_STEPS': (512, 1024), 'TRAIN_TIME_LIMIT': (5_000, 10_000), 'ACTION_REPEAT': (8, 4)}
+# a stop at -105, confirmed on 500 episodes, after at most 20 minutes of training
+SLOW = {'STOP_RETURN': (-100.0, -105.0), 'CONFIRM_EPISODES': (1000, 500),
+        'MAX_TRAIN_SECONDS': (540.0, 1200.0)}
 VARIANTS = {
-    # rewards are not all -1, so no evaluation may give up; its best policies score ~94
-    ('ENV_ID', 'MountainCarContinuous-v0'): {
-        **FIRST_STUDY, 'ACTION_REPEAT': (8, 1), 'STOP_RETURN': (-100.0, 93.0),
-        'CONFIRM_EPISODES': (1000, 500), 'EVAL_GIVE_UP': (True, False)},
-    # smaller steps, a bigger entropy bonus and bigger batches: at the MLP's, it collapsed
-    ('POLICY', 'lstm'): {
-        **FIRST_STUDY, **STOP_AT_MINUS_105, **TWENTY_MINUTES, 'LEARNING_RATE': (1.06e-3, 6e-4),
-        'ENTROPY_COEF': (0.0483, 0.02), 'EPISODES_PER_UPDATE': (4, 16), 'UPDATE_STEPS': (512, 4096)},
-    # every step renders a frame: slower steps, fewer evaluation episodes, smaller learning rates
-    ('POLICY', 'cnn'): {
-        **FIRST_STUDY, **STOP_AT_MINUS_105, **TWENTY_MINUTES, 'EVAL_EPISODES': (100, 20),
-        'LEARNING_RATE': (1.06e-3, 2.5e-4), 'VALUE_LEARNING_RATE': (9.82e-4, 2.5e-4)},
+    # the Gaussian: its rewards are not all -1, so no evaluation may give up; its best is ~94
+    ('ENV_ID', 'MountainCarContinuous-v0'): {**FIRST_STUDY, 'ACTION_REPEAT': (8, 1),
+                                             'STOP_RETURN': (-100.0, 93.0), 'CONFIRM_EPISODES': (1000, 500),
+                                             'EVAL_GIVE_UP': (True, False)},
+    # the LSTM: smaller steps, a bigger entropy bonus, bigger batches (at the MLP's, it collapsed)
+    ('POLICY', 'lstm'): {**FIRST_STUDY, **SLOW, 'LEARNING_RATE': (1.06e-3, 6e-4),
+                         'ENTROPY_COEF': (0.0483, 0.02), 'EPISODES_PER_UPDATE': (4, 16),
+                         'UPDATE_STEPS': (512, 4096)},
+    # the CNN: every step renders a frame, so fewer evaluation episodes, smaller learning rates
+    ('POLICY', 'cnn'): {**FIRST_STUDY, **SLOW, 'EVAL_EPISODES': (100, 20),
+                        'LEARNING_RATE': (1.06e-3, 2.5e-4), 'VALUE_LEARNING_RATE': (9.82e-4, 2.5e-4)},
 }
 
 
 # %% 3.1 / 4.2 The policy network, and the value network that serves as its baseline
-# ==========================================================================================
 
 
 def init_weights(m):
@@ -155,11 +151,8 @@ def init_weights(m):
 
 class ObservationScaler(nn.Module):
     """Maps each observation feature from [low, high] to [-1, 1] (with no bounds: leaves it).
-
-    Position spans 1.8 but velocity only 0.14: unscaled, the network barely sees velocity, the
-    feature that decides which way to push. The bounds are buffers, so they are saved in the
-    state_dict and a loaded model takes raw observations.
-    """
+    Position spans 1.8 but velocity only 0.14: unscaled, the network barely sees velocity, which
+    decides which way to push. The bounds are buffers: a loaded model takes raw observations."""
 
     def __init__(self, state_dim, low=None, high=None, hide_velocity=False):
         super().__init__()
@@ -168,8 +161,7 @@ class ObservationScaler(nn.Module):
         self.register_buffer('half_range', torch.as_tensor((high - low) / 2, dtype=torch.float32))
         # HIDE_VELOCITY zeroes MountainCar's second feature, the velocity (as Stable-Baselines3's
         # "NoVel" envs do); the checkpoint records the flag, so a loaded model sees the same.
-        keep = torch.ones(state_dim)
-        keep[1:] = 0.0 if hide_velocity else 1.0
+        keep = torch.tensor([1.0] + [0.0 if hide_velocity else 1.0] * (state_dim - 1))
         self.register_buffer('keep', keep, persistent=False)
 
     def forward(self, x):
@@ -178,11 +170,10 @@ class ObservationScaler(nn.Module):
 
 class Policy(nn.Module):
     """What REINFORCE and the evaluation ask of a policy network: distribution(states), pi(.|s)
-    as a torch distribution (its log_prob, entropy and mode); sample(states, rng), the actions;
-    greedy(states), the most probable ones; and start(n) before stepping n envs, forget(i) when
-    env i starts a new episode (a feed-forward policy remembers nothing: they do nothing).
-    frames: whether it sees the env's rendered frames rather than its state. action_repeat: the
-    env steps it holds each action for (ACTION_REPEAT), in training and in every evaluation."""
+    as a torch distribution (log_prob, entropy, mode); sample(states, rng); greedy(states); and
+    start(n) before stepping n envs, forget(i) when env i starts anew (a feed-forward policy
+    remembers nothing: they do nothing). frames: it sees rendered frames, not states.
+    action_repeat: the env steps it holds each action for (ACTION_REPEAT), in every episode."""
     frames = False
     action_repeat = 1
 
@@ -233,22 +224,18 @@ class PolicyNetwork(Policy):
 
 def sample_categorical(action_probs, rng):
     """a ~ Categorical(action_probs) for every row, by inverse-CDF sampling with u ~ U(0, 1): a is
-    the first action with P(A <= a) >= u, that is the number of actions before it whose
-    cumulative probability is below u. The last action's cumulative probability (1, up to
-    rounding) is left out, so rounding can never give an action past the last. The article
-    called torch.multinomial once per step; on a batch of a few states numpy is faster."""
+    the number of actions whose cumulative probability is below u (the last one's, 1 up to
+    rounding, left out). The article called torch.multinomial once per step; numpy is faster."""
     u = rng.random((len(action_probs), 1))
     return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
 
 
 class ValueNetwork(nn.Module):
-    """V(s; w) ~ E[G_t | s_t = s] / RETURN_SCALE: the baseline b(s) of REINFORCE with baseline.
-
-    Not in the article. Subtracting any b(s) leaves the policy gradient unbiased, because
+    """V(s; w) ~ E[G_t | s_t = s] / RETURN_SCALE: the baseline b(s) of REINFORCE with baseline,
+    not in the article. Subtracting any b(s) leaves the policy gradient unbiased, as
     E[grad log pi(a|s) * b(s)] = b(s) * grad sum_a pi(a|s) = 0, and a good one (the expected
     return) removes most of the variance: what is left says whether an action did better or
-    worse than usual from that state.
-    """
+    worse than usual from that state."""
 
     def __init__(self, state_dim, hidden_dim=128, obs_low=None, obs_high=None):
         super().__init__()
@@ -265,16 +252,14 @@ class ValueNetwork(nn.Module):
 
 
 # %% 3.1.1 / 3.1.2 The article's other policy networks (the default run uses none of them)
-# ==========================================================================================
 # Each gives REINFORCE what PolicyNetwork gives: distribution() and sample().
 
 
 class ContinuousPolicyNetwork(PolicyNetwork):
     """3.1.2: the Gaussian policy of 2.1.1, for continuous actions (MountainCarContinuous-v0):
-    pi(a|s) = N(a; mu(s; theta), sigma^2), mu from PolicyNetwork's 3-layer MLP (its output is
-    the mean here, not scores), log sigma one learned number per action dimension (it does not
-    depend on s). The env receives a clipped to its bounds (the ClipAction wrapper); the
-    log-probability is of the sample a itself."""
+    pi(a|s) = N(a; mu(s; theta), sigma^2), mu PolicyNetwork's MLP (its output is the mean, not
+    scores), log sigma a learned number per action dimension, not depending on s. The env gets
+    a clipped to its bounds (ClipAction); the log-probability is of the sample a itself."""
 
     def __init__(self, state_dim, action_dim, hidden_dim=128, obs_low=None, obs_high=None,
                  init_std=1.0, hide_velocity=False):
@@ -282,8 +267,7 @@ class ContinuousPolicyNetwork(PolicyNetwork):
         self.log_std = nn.Parameter(torch.full((action_dim,), float(np.log(init_std))))
 
     def mean(self, x):
-        """mu(s; theta): the MLP's output"""
-        return self.logits(x)
+        return self.logits(x)             # mu(s; theta), the MLP's output
 
     def forward(self, x):
         return self.mean(x)
@@ -300,12 +284,10 @@ class ContinuousPolicyNetwork(PolicyNetwork):
 
 
 class RNNPolicyNetwork(Policy):
-    """3.1.1: pi(a_t|s_1..s_t; theta), an LSTM between two linear layers. Its memory (h, c)
-    carries what the observations so far say: with HIDE_VELOCITY, where the car is going.
-
-    While envs are stepped, self.memory holds one row of (h, c) per env (start, forget); the
-    update runs the LSTM over each whole episode from an empty memory. The article's LSTM read
-    the raw observation; here a linear layer first turns the scaled one into 128 features."""
+    """3.1.1: pi(a_t|s_1..s_t; theta), an LSTM between two linear layers; its memory (h, c)
+    carries what the observations so far say (with HIDE_VELOCITY, where the car is going). While
+    envs are stepped, self.memory holds a row per env; the update runs the LSTM over each whole
+    episode from an empty memory. (The article's LSTM read the raw observation, not features.)"""
 
     def __init__(self, state_dim, action_dim, hidden_dim=128, obs_low=None, obs_high=None,
                  hide_velocity=False):
@@ -341,9 +323,8 @@ class RNNPolicyNetwork(Policy):
 
     def step(self, x):
         """pi(.|s_1..s_t) for one step of every env, carrying the memory forward."""
-        # On the CPU, PyTorch hands an LSTM call to oneDNN, whose set-up (~100 us a call) pays
-        # for itself over the update's episodes of thousands of steps, but made a call for one
-        # step three times slower than PyTorch's own loop (benchmarks/lstm_onednn.py).
+        # oneDNN's set-up (~100 us a call) pays off over an update's long episodes, not over one
+        # step, which PyTorch's own loop runs three times faster (benchmarks/lstm_onednn.py).
         with onednn(enabled=False):
             logits, self.memory = self.logits(x.unsqueeze(0), self.memory)
         return Categorical(logits=logits.squeeze(0), validate_args=False)
@@ -356,12 +337,11 @@ class RNNPolicyNetwork(Policy):
 
 
 class CNNPolicyNetwork(PolicyNetwork):
-    """3.1.1: pi(a|frames; theta), a convolutional network over the env's own rendered frames,
-    the last two of them, gray and 8 times smaller (plumbing/envs.py, FrameObservation): one
-    frame shows where the car is, only two show where it is going. Its distribution and sample
-    are PolicyNetwork's; only the layers before the logits differ. It is smaller than the
-    article's (the Atari network: three convolutions of 32, 64, 64 filters and 512 units, 2.4M
-    multiply-adds a frame here, against 0.7M): the CPU that runs it also renders every frame."""
+    """3.1.1: pi(a|frames; theta), a convolutional network over the env's last two rendered
+    frames, gray and 8 times smaller (plumbing/envs.py): one shows where the car is, two where it
+    is going. Only its layers before the logits differ from PolicyNetwork's. It is smaller than
+    the article's (the Atari network, three convolutions of 32, 64, 64 filters and 512 units:
+    2.4M multiply-adds a frame here, against 0.7M), as the CPU that runs it also renders."""
     frames = True
 
     def __init__(self, frame_shape, action_dim, hidden_dim=128):
@@ -401,16 +381,13 @@ POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyN
 
 
 # %% 3.2 The reward function: discounted rewards
-# ==========================================================================================
 
 
 def compute_discounted_rewards(rewards, gamma, final_value=0.0):
-    """3.2.2: the return G_t = sum_k gamma^k r_{t+k} for every step, in one backward pass.
-
-    The article's update_policy summed the series afresh at every step, O(T^2): minutes for
-    one long early episode. The recurrence below is O(T). final_value is G_T, what the episode
-    would still have earned after its last step: 0 at the goal, V(s_T) where a time limit cut it.
-    """
+    """3.2.2: the return G_t = sum_k gamma^k r_{t+k} for every step, in one backward pass. The
+    article's update_policy summed the series afresh at every step, O(T^2): minutes for one long
+    early episode; the recurrence is O(T). final_value is G_T, what the episode would still have
+    earned after its last step: 0 at the goal, V(s_T) where a time limit cut it."""
     returns = np.empty(len(rewards), dtype=np.float32)
     cumulative_reward = final_value
     for t in reversed(range(len(rewards))):
@@ -420,15 +397,14 @@ def compute_discounted_rewards(rewards, gamma, final_value=0.0):
 
 
 # %% 3.3 / 4.3 The REINFORCE algorithm
-# ==========================================================================================
 # In update_policy and the collection, lines under "REINFORCE:" are Williams' algorithm; lines
 # under "ADDED:" are what this project adds to make it work on MountainCar (README: How it works).
 
 
 @dataclass
 class Episode:
-    """One finished episode: observations s_t, actions a_t, rewards r_t, and how it ended. A
-    step t is one action, held for ACTION_REPEAT env steps, and r_t the sum of their rewards."""
+    """One finished episode: s_t, a_t, r_t and how it ended. A step t is one action, held for
+    ACTION_REPEAT env steps, and r_t the sum of their rewards."""
     observations: np.ndarray  # (T, state_dim) float32, or (T, *frame_shape) uint8 frames
     actions: np.ndarray       # (T,) int64, or (T, action_dim) float32 for continuous actions
     rewards: np.ndarray       # (T,) float32
@@ -452,35 +428,28 @@ def reinforce_loss(policy_network, observations, actions, advantages, entropy_co
 
 
 def compute_advantages(returns, baseline, normalize):
-    """A_t = G_t - b(s_t), and with normalize, standardised across the whole batch: the article
-    standardised the returns within one episode, which for MountainCar's constant -1 rewards
-    leaves a signal that depends only on the time step t. The 1e-8 (the article: 1e-9; either
-    is lost in float32 beside a real std) only guards against a batch whose A_t are all equal."""
+    """A_t = G_t - b(s_t), with normalize standardised across the batch (the article did so within
+    one episode: for MountainCar's constant -1 rewards, a signal that depends only on t). The 1e-8
+    (the article: 1e-9, lost in float32 beside a real std) guards a batch of equal A_t."""
     advantages = returns - baseline
     if normalize and len(advantages) > 1:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     return advantages
 
 
-# Steps per forward/backward pass in an update: bounds the memory an update needs.
-UPDATE_CHUNK = 4096
-
-
-def chunks(lengths, device):
-    """The steps of whole episodes laid end to end, in groups of at most UPDATE_CHUNK steps (a
-    longer episode is a group of its own): each group's indices, its episodes' lengths, and its
-    share of all the steps, n_k / N. The weights make the groups' mean losses add up to the
-    batch's: sum_k (n_k / N) * (1 / n_k) sum_{t in k} l_t = (1 / N) sum_t l_t."""
-    groups = [[]]
-    for length in lengths:
-        if groups[-1] and sum(groups[-1]) + length > UPDATE_CHUNK:
-            groups.append([])
-        groups[-1].append(length)
-    n, start = sum(lengths), 0
-    for group in groups:
-        size = sum(group)
-        yield torch.arange(start, start + size, device=device), group, size / n
-        start += size
+@torch.no_grad()
+def final_values(episodes, value_network, config, device):
+    """G_T of every episode: 0 where it reached the goal, V(s_T) where the training time limit
+    cut it (BOOTSTRAP_CUT). A time limit is not the task's end: counting the missing tail as 0
+    made the last few hundred steps before every cut look nearly free, and early on most are cut."""
+    values = [0.0] * len(episodes)
+    cut = [i for i, e in enumerate(episodes) if not e.terminated]
+    if config['BOOTSTRAP_CUT'] and config['BASELINE'] and cut:
+        states = torch.from_numpy(np.stack([episodes[i].final_observation for i in cut]))
+        v = value_network(states.to(device)) * config['RETURN_SCALE']
+        for i, value in zip(cut, v.tolist()):
+            values[i] = value
+    return values
 
 
 @torch.no_grad()
@@ -491,28 +460,23 @@ def average_into(average, network, weight):
 
 
 def recent_steps(episodes, updates, max_lag):
-    """1 for each step that a policy at most max_lag updates older than this one (updates
-    made so far) sampled, 0 for older steps, which then add nothing to the gradient. REINFORCE's
-    estimate assumes that pi itself chose every a_t, but an episode goes on through many
-    updates (early ones last thousands of steps) (README: How it works)."""
+    """1 for each step sampled by a policy at most max_lag updates older than this one, 0 for
+    older ones, which then add nothing to the gradient: REINFORCE assumes that pi itself chose
+    every a_t, but an episode goes on through many updates (early ones last thousands of steps)."""
     lag = updates - torch.from_numpy(np.concatenate([e.sampled_by for e in episodes]))
     return (lag <= max_lag).float()
 
 
 class REINFORCE:
-    """4.3: Monte-Carlo policy gradient (Williams, 1992), with a learned baseline.
-
-    Each update uses the episodes finished since the last one: EPISODES_PER_UPDATE of them, or
-    fewer once they hold UPDATE_STEPS steps (early episodes last thousands of steps):
-        grad J(theta) ~ mean over steps of  grad log pi(a_t|s_t) * (G_t - b(s_t))
-    """
+    """4.3: Monte-Carlo policy gradient (Williams, 1992), with a learned baseline. Each update
+    uses the episodes finished since the last: EPISODES_PER_UPDATE, or fewer once they hold
+    UPDATE_STEPS steps:   grad J(theta) ~ mean_t grad log pi(a_t|s_t) * (G_t - b(s_t))"""
 
     def __init__(self, envs, policy_network, value_network, config, device):
         self.envs = envs
         self.policy_network = policy_network
-        # The policy that evaluations score and the checkpoint saves: a running average of the
-        # trained weights (Polyak averaging). Each noisy update moves the greedy policy; the
-        # average moves less (README: How it works).
+        # The policy that evaluations score and the checkpoint saves: a running (Polyak) average
+        # of the trained weights, which each noisy update moves less than it moves them.
         self.average_policy = copy.deepcopy(policy_network)
         self.value_network = value_network
         self.config = config
@@ -520,34 +484,26 @@ class REINFORCE:
         # GAMMA discounts one env step; a step of the agent holds ACTION_REPEAT of them, so its
         # discount is gamma^k: the returns look as far ahead in env steps whatever k is.
         self.gamma = config['GAMMA'] ** config['ACTION_REPEAT']
-        # Each trainer builds its own Adam (the article passed one in, and Optuna's trials then
-        # shared one network and its optimizer's moments). foreach=True: each step of Adam's math
-        # is one call for all the weights, not one per tensor (the same numbers, a little sooner).
+        # Each trainer builds its own Adam (the article passed one in, so Optuna's trials shared
+        # its moments). foreach=True: one call per step for all weights (same numbers, sooner).
         self.optimizer = optim.Adam(policy_network.parameters(), lr=config['LEARNING_RATE'],
                                     foreach=True)
         self.value_optimizer = optim.Adam(value_network.parameters(),
                                           lr=config['VALUE_LEARNING_RATE'], foreach=True)
         self.continuous = isinstance(envs.action_space, gym.spaces.Box)
-        self.episode = 0           # finished training episodes so far
-        self.env_steps = 0         # training env steps so far
-        self.updates = 0           # policy updates so far
-        self.history = []          # one dict per evaluation
-        self.rng = np.random.default_rng(config['SEED'])  # draws the training actions
-        self.validation_episodes = 0  # validation seeds used so far
-        self.observations = None   # the current observation of every env
-        self.recorders = None      # the episode in progress in every env
+        self.rng = np.random.default_rng(config['SEED'])   # draws the training actions
+        self.episode = self.env_steps = self.updates = 0   # finished episodes, env steps, updates
+        self.validation_episodes, self.history = 0, []     # validation seeds used, evaluations
+        self.observations = self.recorders = None          # each env's state and episode so far
         # The article's __init__ also loaded MODEL_PATH whenever it existed, so that every run
         # silently went on from the last one; here that is RESUME=True (load_checkpoint).
 
     def train(self, max_episodes, max_env_steps, max_seconds, save_model=True, quiet=False,
               on_evaluation=None, log=None):
         """Collect, update, evaluate, stop: until a budget is spent or STOP_RETURN is confirmed.
-
-        The article printed a line per episode, saved every 5 episodes and called gc.collect()
-        after each; late in a run hundreds of episodes end every second, and nothing here makes
-        garbage that needs the collector. A line and a checkpoint come with each evaluation
-        instead. The budgets, the schedule, the stop rule, the log and the lines are the
-        TrainingRun's (plumbing/training_run.py), which also documents the arguments."""
+        The article printed a line per episode, saved every 5 and called gc.collect() after each;
+        late in a run hundreds of episodes end every second. A line and a checkpoint come with
+        each evaluation instead (plumbing/training_run.py: the budgets, stop rule, log, arguments)."""
         config = self.config
         with TrainingRun(self, (max_episodes, max_env_steps, max_seconds), save_model, quiet, log,
                          on_evaluation) as run:
@@ -577,19 +533,12 @@ class REINFORCE:
         return evaluate_policy(self.average_policy, self.config['ENV_ID'], n_episodes,
                                first_seed, self.device, pass_mark, vector=self.config['VECTOR_ENV'])
 
-    # --- collecting episodes -----------------------------------------------------------------
-
     def collect_episodes(self, n_episodes, max_steps=None, max_env_steps=float('inf')):
-        """Steps all envs in lockstep until n_episodes have finished, or fewer that hold
-        max_steps env steps in all, and returns them; fewer once the step budget max_env_steps is
-        spent (Monte Carlo needs whole episodes, so unfinished ones are never used).
-
-        Each env starts a new episode as soon as its last one ends, so no env waits for the
-        slowest (early episodes are long-tailed: a random walk takes 45k steps on average).
-        Episodes still running when the batch is full carry on into the next batch; their
-        first steps were sampled by a policy one or more updates older (the progress line's
-        lag), a departure from strict on-policy sampling that we accept to keep every env busy.
-        """
+        """Steps all envs in lockstep until n_episodes have finished (or fewer that hold max_steps
+        env steps, or the max_env_steps budget is spent) and returns them. Each env starts anew as
+        soon as its episode ends, so none waits for the slowest (a random walk takes 45k steps).
+        Episodes still running go on into the next batch; their first steps were sampled by a
+        policy some updates older (the lag), which we accept to keep every env busy."""
         if self.observations is None:
             self.start_envs()
         finished, finished_steps = [], 0
@@ -631,8 +580,6 @@ class REINFORCE:
         """a_t ~ pi(.|s_t) for every env at once: one forward pass for all of them."""
         return self.policy_network.sample(torch.from_numpy(observations).to(self.device), self.rng)
 
-    # --- the update --------------------------------------------------------------------------
-
     def update_policy(self, episodes):
         """One gradient step of the policy (and of the baseline) on a batch of episodes."""
         config = self.config
@@ -640,9 +587,9 @@ class REINFORCE:
         # training time limit cut an episode, G_T = V(s_T) (BOOTSTRAP_CUT).
         observations = torch.from_numpy(np.concatenate([e.observations for e in episodes]))
         actions = torch.from_numpy(np.concatenate([e.actions for e in episodes]))
-        returns = torch.from_numpy(np.concatenate(
-            [compute_discounted_rewards(e.rewards.tolist(), self.gamma, final_value)
-             for e, final_value in zip(episodes, self.final_values(episodes))]))
+        ends = final_values(episodes, self.value_network, config, self.device)      # G_T
+        returns = torch.from_numpy(np.concatenate([compute_discounted_rewards(
+            e.rewards.tolist(), self.gamma, end) for e, end in zip(episodes, ends)]))
         observations, actions, returns = (x.to(self.device) for x in (observations, actions, returns))
         self.optimizer.zero_grad()
         self.value_optimizer.zero_grad()
@@ -652,15 +599,14 @@ class REINFORCE:
         advantages = compute_advantages(returns, baseline, config['NORMALIZE_ADVANTAGES'])
         if config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
             # ADDED: every episode was cut before the goal, so the returns differ only by noise,
-            # which standardising would blow up to full-size steps that push pi anywhere. The
+            # which standardising would blow up into full-size steps that push pi anywhere; the
             # entropy bonus alone pulls pi back toward uniform, whose random walk reaches the goal.
             advantages = torch.zeros_like(advantages)
         if config['MAX_LAG'] is not None:     # ADDED: learn only from recent steps (MAX_LAG)
             advantages = advantages * recent_steps(episodes, self.updates, config['MAX_LAG']).to(self.device)
         # REINFORCE: the loss -mean_t log pi(a_t|s_t) A_t and its gradient. ADDED: the entropy
-        # bonus, and the steps taken in chunks (the article kept the autograd graph of every step
-        # of an episode alive until its end): memory no longer grows with episode length, and
-        # the gradients add up to those of the whole batch.
+        # bonus, and chunks of steps (the article kept every step's graph alive until the end):
+        # memory no longer grows with episode length, and the gradients add up to the batch's.
         entropy, loss = 0.0, 0.0
         for chunk, chunk_lengths, weight in chunks(lengths, self.device):
             policy_loss, chunk_entropy = reinforce_loss(self.policy_network, observations[chunk],
@@ -681,21 +627,6 @@ class REINFORCE:
         self.updates += 1
         return {'entropy': entropy, 'lag': lag, 'value_loss': value_loss,
                 'explained_variance': explained_variance(returns, baseline, config['BASELINE'])}
-
-    @torch.no_grad()
-    def final_values(self, episodes):
-        """G_T of every episode: 0 where it reached the goal (nothing more to earn), and where
-        the training time limit cut it, V(s_T), the return expected from the state it was cut
-        in. A time limit is not the end of the task: counting the missing tail as 0 made the
-        last few hundred steps before every cut look nearly free, and early on most are cut."""
-        values = [0.0] * len(episodes)
-        cut = [i for i, e in enumerate(episodes) if not e.terminated]
-        if self.config['BOOTSTRAP_CUT'] and self.config['BASELINE'] and cut:
-            states = torch.from_numpy(np.stack([episodes[i].final_observation for i in cut]))
-            v = self.value_network(states.to(self.device)) * self.config['RETURN_SCALE']
-            for i, value in zip(cut, v.tolist()):
-                values[i] = value
-        return values
 
     def fit_baseline(self, observations, returns, lengths):
         """b(s_t) = V(s_t) * RETURN_SCALE for every step (zero without a baseline), and the
@@ -722,7 +653,6 @@ class REINFORCE:
 
 
 # %% Evaluation and the video: the standard env (200-step limit, its own reward), greedy actions
-# ==========================================================================================
 
 
 @torch.inference_mode()
@@ -734,16 +664,11 @@ def greedy_actions(policy_network, observations, device):
 
 def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu', pass_mark=None,
                     progress=None, vector=False):
-    """Greedy returns of n_episodes episodes, on seeds first_seed, first_seed + 1, ...
-
-    The envs are the unmodified env (its 200-step limit and reward), stepped side by side:
-    gymnasium's own, or with vector=True (VECTOR_ENV) the vector env, the same numbers. With a
-    pass_mark, it gives up as soon as the mean return can no longer reach it: every reward of
-    MountainCar-v0 is -1, so a return so far is at least the final one, and once their mean is
-    below pass_mark no remaining step can lift it back. An untrained policy's evaluation then
-    ends after 111 steps instead of 200, with the same pass or fail. progress, a Progress, if
-    given, counts the steps of the longest episode.
-    """
+    """Greedy returns of n_episodes episodes of the unmodified env (its 200-step limit, its
+    reward), on seeds first_seed, first_seed + 1, ..., side by side (vector=True: the vector env,
+    the same numbers). With a pass_mark, it gives up once the mean can no longer reach it: every
+    reward of MountainCar-v0 is -1, so a return so far bounds the final one from above (an
+    untrained policy's evaluation ends after 111 steps, not 200). progress: counts the steps."""
     envs = make_envs(n_episodes, env_id, policy_network.frames, policy_network.action_repeat, vector)
     observations = envs.reset(range(first_seed, first_seed + n_episodes))
     returns = np.zeros(n_episodes)
@@ -767,10 +692,6 @@ def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'
             'first_seed': first_seed, 'complete': not running.size}
 
 
-def reward_threshold(env_id):
-    return gym.spec(env_id).reward_threshold
-
-
 def load_policy(path):
     """The policy network saved at path (whichever class was trained), in eval mode, on the CPU;
     it takes raw observations."""
@@ -791,61 +712,38 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
         action = greedy_actions(policy_network, observation[None], device)[0]
         observation, _, terminated, truncated, _ = env.step(action)
         done = terminated or truncated
-    fps = env.metadata.get('render_fps', 30)
     env.close()
-    files.write_video(path, frames, fps)
+    files.write_video(path, frames, fps=env.metadata.get('render_fps', 30))
     return len(frames)
 
 
 # %% 4.4 Optimizing hyperparameters with Optuna
-# ==========================================================================================
 
 
 class Optimizer:
-    """4.4: the article's Optuna wrapper (not a torch optimizer: REINFORCE builds its own Adam):
-    a study of the flags that matter most, shared by any number of workers.
+    """4.4: the article's Optuna wrapper (not a torch optimizer: REINFORCE builds its own Adam).
+    The article reused one network for every trial, so each started where the last stopped, and
+    kept its study in memory, lost with the process. Here every trial trains fresh networks, and
+    the study lives in STORAGE: a rerun continues it, and every `python main.py FINETUNE=True` on
+    it is one more worker. A trial's score: the greedy mean return on validation seeds after
+    FINETUNE_STEPS env steps, averaged over FINETUNE_SEEDS training seeds (luck is worth points)."""
 
-    The article reused one network for every trial, so each trial started where the last one
-    stopped, and ran its trials in one process with in-memory storage, lost if the process died.
-    Here every trial trains fresh networks, and the study lives in STORAGE: a rerun continues it,
-    and every `python main.py FINETUNE=True` started on the same STORAGE is one more worker.
-
-    A trial's score is what we want of the tuned agent: its greedy mean return on validation
-    seeds after FINETUNE_STEPS env steps of training, averaged over FINETUNE_SEEDS training seeds
-    (one seed's luck is worth a few points). Every trial spends the same budget, so their scores,
-    and their evaluations along the way, compare like with like.
-    """
-
-    # The search space: (low, high) for a number drawn on a log scale, or a list of the values to
-    # try. Every default lies inside, so the first trial of a new study can be the defaults.
+    # (low, high): drawn on a log scale; a list: the values to try. Every default lies inside.
     SEARCH_SPACE = {
         'LEARNING_RATE': (1e-4, 1e-2),         # above 1e-2 the policy diverges
         'GAMMA': (0.99, 0.999),                # below 0.99 it sees ~100 steps ahead, the task's length
-        'VALUE_LEARNING_RATE': (3e-4, 3e-2),
-        'ENTROPY_COEF': (1e-3, 5e-2),
-        'POLICY_AVERAGE': (0.01, 1.0),
-        'NUM_ENVS': [4, 8, 16, 32],
-        'EPISODES_PER_UPDATE': [1, 2, 4, 8, 16],
-        'UPDATE_STEPS': [512, 1024, 2048, 4096, 8192],
-        'TRAIN_TIME_LIMIT': [2000, 5000, 10000],
+        'VALUE_LEARNING_RATE': (3e-4, 3e-2), 'ENTROPY_COEF': (1e-3, 5e-2), 'POLICY_AVERAGE': (0.01, 1.0),
+        'NUM_ENVS': [4, 8, 16, 32], 'EPISODES_PER_UPDATE': [1, 2, 4, 8, 16],
+        'UPDATE_STEPS': [512, 1024, 2048, 4096, 8192], 'TRAIN_TIME_LIMIT': [2000, 5000, 10000],
         'ACTION_REPEAT': [1, 2, 4, 8],
     }
-    # The pruner stops a trial whose evaluation is below the median of the earlier trials'
-    # evaluations at the same step. Median rather than successive halving: every trial has the
-    # same budget and reports at the same steps, which is what the median rule compares, and it
-    # needs no resource schedule. No pruning before 5 trials have finished (a median of fewer
-    # is noise), nor in the first third of a trial's first seed (early evaluations are all -200).
-    PRUNE_AFTER_TRIALS = 5
-    PRUNE_AFTER_FRACTION = 1 / 3
-
     def __init__(self, config, device):
         self.config = config
         self.device = device
-        self.reported = set()       # (trial number, step) of every value handed to the pruner
 
     def suggest_flags(self, trial):
-        """The tuned flags' values for this trial."""
-        # suggest_float(..., log=True): the article's log-uniform and uniform calls are deprecated.
+        """The tuned flags' values for this trial (the article's suggest_loguniform and
+        suggest_uniform are deprecated: suggest_float)."""
         return {name: trial.suggest_categorical(name, space) if isinstance(space, list)
                 else trial.suggest_float(name, *space, log=True)
                 for name, space in self.SEARCH_SPACE.items()}
@@ -856,39 +754,29 @@ class Optimizer:
         trial.study.sampler = optuna.samplers.TPESampler(seed=self.config['SEED'] * 100_000
                                                          + trial.number)
         refuse_past_the_budget(trial, self.config['FINETUNE_TRIALS'])
-        # Every trial spends its whole budget (no STOP_RETURN) and evaluates in full (no
+        # Every trial spends its whole budget, FINETUNE_STEPS env steps a seed (the article: 100
+        # episodes, which shrink from thousands of steps to ~110), and evaluates in full (no
         # EVAL_GIVE_UP: a given-up evaluation is only a bound, and the pruner compares values).
-        # The article trained each trial for 100 episodes; ours, FINETUNE_STEPS env steps per
-        # seed, the same work for every trial (episodes shrink from thousands of steps to ~110).
         config = {**self.config, **self.suggest_flags(trial), 'STOP_RETURN': None,
                   'EVAL_GIVE_UP': False}
         scores = []
         for k in range(config['FINETUNE_SEEDS']):
             trainer = build_trainer({**config, 'SEED': config['FINETUNE_SEED'] + k}, self.device)
-            try:
+            with noting_divergence(trial), contextlib.closing(trainer.envs):
                 trainer.train(config['TRAINING_EPISODES'], config['FINETUNE_STEPS'],
                               config['MAX_TRAIN_SECONDS'], save_model=False, quiet=True,
                               on_evaluation=lambda record: self.report(trial, k, record))
-            except TrainingDiverged as e:
-                trial.set_user_attr('failure', str(e))
-                raise
-            finally:
-                trainer.envs.close()
             # on CONFIRM_EPISODES validation seeds: the same ones for every trial
             scores.append(trainer.validate(config['CONFIRM_EPISODES'])['mean'])
         trial.set_user_attr('scores', scores)
         return float(np.mean(scores))
 
     def report(self, trial, seed_index, record):
-        """Hands an evaluation to the pruner. The steps of a trial's k-th seed come after those
-        of its earlier seeds; steps are rounded down to the evaluation interval, so that trials
-        with different batch sizes are compared at the same step."""
+        """Hands an evaluation to the pruner, at its step after the trial's earlier seeds' steps,
+        rounded down to EVAL_INTERVAL so that trials of all batch sizes compare at one step."""
         interval = self.config['EVAL_INTERVAL']
         step = seed_index * self.config['FINETUNE_STEPS'] + record['env_steps'] // interval * interval
-        if (trial.number, step) not in self.reported:    # the last one can share its step
-            trial.report(record['mean'], step)
-            self.reported.add((trial.number, step))
-        trial.set_user_attr('heartbeat', time.time())   # a worker that stops beating lost its trial
+        report_to_pruner(trial, step, record['mean'])     # and the trial's heartbeat
         if trial.should_prune():
             raise optuna.TrialPruned(f"pruned at step {step:,}")
 
@@ -897,22 +785,14 @@ class Optimizer:
         saves the best flags to PARAMS_PATH and the study's plots, and returns the flags."""
         config = self.config
         optuna.logging.set_verbosity(optuna.logging.ERROR)   # run_until_full prints a line a trial
-        pruner = optuna.pruners.MedianPruner(
-            n_startup_trials=self.PRUNE_AFTER_TRIALS,
-            n_warmup_steps=int(config['FINETUNE_STEPS'] * self.PRUNE_AFTER_FRACTION))
-        study = open_study(config, pruner, self.SEARCH_SPACE)     # in STORAGE, maybe shared
+        # A median pruner stops a trial below the median of the others at the same step
+        study = open_study(config, make_pruner(config), self.SEARCH_SPACE)   # STORAGE's, shared
         run_until_full(study, self.objective, n_trials, config)    # every worker's trials count
-        best = best_trial(study)
-        if best is None:
-            raise UsageError(f"STORAGE={config['STORAGE']}: no trial of study "
-                             f"'{config['STUDY_NAME']}' completed (all pruned or failed)")
-        print(f"Best trial {best.number}: greedy mean return {best.value:.1f}; "
-              + format_flags(best.params))
+        best = best_completed_trial(study, config)     # the article: study.best_params
         if save_params:
             files.save_params_file(config['PARAMS_PATH'], best.params)
             print(f"Saved its flags to {config['PARAMS_PATH']}")
-            for path in save_study_plots(study, config):
-                print(f"Saved {path}")
+            save_study_plots(study, config)
         return dict(best.params)
 
 
@@ -938,20 +818,18 @@ def load_params(path, config):
 
 
 # %% 4.5 Running the training process: the device, the env, the networks, the trainer
-# ==========================================================================================
 
 
 def choose_device(name, policy='mlp'):
     """The device, and why it was chosen. (The article's `'cuda' if available else 'mps'`
     crashed on a machine with neither.)"""
-    if name == 'auto':
-        if policy == 'cnn' and torch.cuda.is_available():
+    if name == 'auto' and policy == 'cnn':
+        if torch.cuda.is_available():
             return torch.device('cuda'), "auto: the CNN's convolutions over frames run faster on a GPU"
-        if policy == 'cnn':
-            return torch.device('cpu'), "auto: no CUDA device here for the CNN"
-        # The other policies are 128-unit MLPs (or an LSTM) fed a few states per step: on a GPU
-        # each step would add a host-device copy and a kernel launch per layer, costing more than
-        # the arithmetic it moves (Stable-Baselines3 warns of the same for its MLP policies).
+        return torch.device('cpu'), "auto: no CUDA device here for the CNN"
+    if name == 'auto':
+        # 128-unit MLPs (or an LSTM) fed a few states a step: on a GPU, a copy and a kernel launch
+        # per layer cost more than the arithmetic (Stable-Baselines3 warns of the same).
         return torch.device('cpu'), "auto: small MLPs run fastest on the CPU; DEVICE=cuda or mps to override"
     if name == 'cuda' and not torch.cuda.is_available():
         raise UsageError("DEVICE=cuda: no CUDA device here; use DEVICE=auto or DEVICE=cpu")
@@ -962,10 +840,8 @@ def choose_device(name, policy='mlp'):
 
 def make_training_envs(config):
     """NUM_ENVS envs of ENV_ID (the article: env = gym.make('MountainCar-v0')). TRAIN_TIME_LIMIT
-    replaces the 200-step limit during training only: within 200 steps a random policy almost
-    never reaches the flag, so nearly every return is -200 and there is next to nothing to
-    learn from. Gymnasium's passive env checker validates an env's API on its first steps, then
-    only adds a wrapper call to every step: off for the training envs, on for evaluation."""
+    replaces the 200-step limit in training only: in 200 steps a random policy almost never
+    reaches the flag, so every return is -200. The env checker stays on in evaluations only."""
     limit = config['TRAIN_TIME_LIMIT']
     return make_envs(config['NUM_ENVS'], config['ENV_ID'], frames=config['POLICY'] == 'cnn',
                      action_repeat=config['ACTION_REPEAT'], vector=config['VECTOR_ENV'],
@@ -1006,23 +882,17 @@ def build_networks(config, env, device):
 def build_trainer(config, device):
     """The REINFORCE trainer of a run (the article: REINFORCE(env, policy_network, ...)), on
     fresh envs and networks, seeded by SEED."""
-    seed_everything(config['SEED'])
-    # One thread outside updates (see plumbing/cpu.py): the count changes the run.
-    torch.set_num_threads(1)
+    random.seed(config['SEED'])     # python's, numpy's and torch's generators; the actions' and
+    np.random.seed(config['SEED'])  # the envs' are seeded where they are made
+    torch.manual_seed(config['SEED'])
+    torch.set_num_threads(1)        # one thread outside updates (plumbing/cpu.py): it changes the run
     envs = make_training_envs(config)
     policy, value = build_networks(config, envs, device)
     return REINFORCE(envs, policy, value, config, device)
 
 
-def seed_everything(seed):
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
 def run(config):
-    """Does what the flags ask (config: what parse_flags returns), and returns a summary dict
-    (the benchmarks read it)."""
+    """Does what the flags ask (config: from parse_flags); returns a summary (for benchmarks)."""
     for line in flag_origin_lines(config, default_config()):
         print(line)
     device, why = choose_device(config['DEVICE'], config['POLICY'])
@@ -1042,7 +912,9 @@ def run(config):
         with files.held_for_writing(training_files(config)):
             policy = train_policy(config, device, summary)
     else:
-        config, policy = load_trained_policy(config, device)
+        policy = load_policy(config['MODEL_PATH']).to(device)
+        config = {**config, 'ENV_ID': policy.env_id}    # the env it was trained on, whatever ENV_ID says
+        print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {policy.env_id})")
     evaluate_and_film(policy, config, device, summary)
     return summary
 
@@ -1058,25 +930,13 @@ def train_policy(config, device, summary):
     started, steps_before = time.perf_counter(), trainer.env_steps
     with open_training_log(config, trainer.env_steps if config['RESUME'] else None) as log:
         summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
-                                           config['MAX_TRAIN_SECONDS'],
-                                           save_model=config['SAVE_MODEL'], log=log)
-    summary['train_seconds'] = time.perf_counter() - started
-    summary['env_steps'] = trainer.env_steps
-    summary['env_steps_this_run'] = trainer.env_steps - steps_before
+                                           config['MAX_TRAIN_SECONDS'], config['SAVE_MODEL'], log=log)
+    summary.update(train_seconds=time.perf_counter() - started, env_steps=trainer.env_steps,
+                   env_steps_this_run=trainer.env_steps - steps_before)
     trainer.envs.close()
     if config['SAVE_MODEL']:
         print(f"Saved model to {config['MODEL_PATH']}")
     return trainer.average_policy.eval()
-
-
-def load_trained_policy(config, device):
-    """TRAIN=False: the policy at MODEL_PATH, and the config with the env it was trained on
-    (whatever ENV_ID says now)."""
-    saved = checkpoints.read(config['MODEL_PATH'])
-    policy = checkpoints.policy_from(saved, config['MODEL_PATH'], POLICY_CLASSES).to(device)
-    trained_on = saved['config'].get('ENV_ID', config['ENV_ID'])
-    print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {trained_on})")
-    return {**config, 'ENV_ID': trained_on}, policy
 
 
 def evaluate_and_film(policy, config, device, summary):
@@ -1115,21 +975,17 @@ def parse_flags(argv):
 
 
 def main(argv=None):
-    """`python main.py NAME=value ...`; returns the exit status. argv: the arguments (None: the
-    command line's; in a notebook, none)."""
+    """`python main.py NAME=value ...` (argv None: sys.argv's, none in a notebook): the status."""
     argv = script_arguments(globals().get('__file__')) if argv is None else argv
     if any(a in ('-h', '--help', 'help') for a in argv):
         print(help_text(__file__, default_config(), VARIANTS))
         return 0
     try:
         run(parse_flags(argv))
-    except UsageError as e:
+    except (UsageError, TrainingDiverged) as e:     # bad input: 2; a diverged run: 3
         print(f"main.py: error: {e}", file=sys.stderr)
-        return 2
-    except TrainingDiverged as e:
-        print(f"main.py: error: {e}", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
+        return 2 if isinstance(e, UsageError) else 3
+    except KeyboardInterrupt:                        # Ctrl-C, after saving the checkpoint
         return 130
     return 0
 

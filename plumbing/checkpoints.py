@@ -63,14 +63,17 @@ def read(path):
 
 
 def policy_from(saved, path, policy_classes):
-    """The saved policy network (the averaged one), in eval mode; policy_classes: name -> class."""
+    """The saved policy network (the averaged one), in eval mode, with the ACTION_REPEAT and the
+    ENV_ID it was trained with as attributes; policy_classes: name -> class."""
     name = saved.get('policy_class', 'PolicyNetwork')
     if name not in policy_classes:
         raise UsageError(f"MODEL_PATH={path}: an unknown policy network {name!r}")
     cls = policy_classes[name]
     policy = cls(**saved['network'])
-    # it acts as it was trained to (a checkpoint from before ACTION_REPEAT acted every step)
+    # it acts as it was trained to (a checkpoint from before ACTION_REPEAT acted every step), on
+    # the env it was trained on
     policy.action_repeat = saved['config'].get('ACTION_REPEAT', 1)
+    policy.env_id = saved['config'].get('ENV_ID', 'MountainCar-v0')
     try:
         policy.load_state_dict(saved['model'])
     except RuntimeError:

@@ -95,6 +95,11 @@ def make_envs(n, env_id, frames=False, action_repeat=1, vector=False, **kwargs):
     return GymnasiumEnvs([make_env(env_id, frames, action_repeat, **kwargs) for _ in range(n)])
 
 
+def reward_threshold(env_id):
+    """The greedy mean return at which gymnasium counts env_id as solved (-110 for MountainCar-v0)."""
+    return gym.spec(env_id).reward_threshold
+
+
 def action_dim(action_space):
     return action_space.shape[0] if isinstance(action_space, gym.spaces.Box) else int(action_space.n)
 

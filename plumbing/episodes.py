@@ -1,8 +1,29 @@
-"""An episode in progress, recorded step by step as packed numbers."""
+"""Episodes as a run handles them: one in progress, recorded step by step as packed numbers, and
+a batch of finished ones laid end to end, in chunks that bound the memory of an update."""
 import array
 
 import numpy as np
 import torch
+
+# Steps per forward/backward pass in an update: bounds the memory an update needs.
+UPDATE_CHUNK = 4096
+
+
+def chunks(lengths, device):
+    """The steps of whole episodes laid end to end, in groups of at most UPDATE_CHUNK steps (a
+    longer episode is a group of its own): each group's indices, its episodes' lengths, and its
+    share of all the steps, n_k / N. The weights make the groups' mean losses add up to the
+    batch's: sum_k (n_k / N) * (1 / n_k) sum_{t in k} l_t = (1 / N) sum_t l_t."""
+    groups = [[]]
+    for length in lengths:
+        if groups[-1] and sum(groups[-1]) + length > UPDATE_CHUNK:
+            groups.append([])
+        groups[-1].append(length)
+    n, start = sum(lengths), 0
+    for group in groups:
+        size = sum(group)
+        yield torch.arange(start, start + size, device=device), group, size / n
+        start += size
 
 
 class EpisodeRecorder:

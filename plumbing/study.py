@@ -4,6 +4,7 @@ shared by every worker, the heartbeat that reruns a killed worker's trial, and i
 Optimizer (main.py, the article's 4.4) holds the search space, the objective and the pruner's
 settings; this module keeps the study going around them.
 """
+import contextlib
 import json
 import os
 import re
@@ -23,6 +24,16 @@ from plumbing.progress import Progress
 class StudyFull(Exception):
     """Raised by a trial that started after the study already held FINETUNE_TRIALS trials."""
     reason = 'started past the budget of trials'
+
+
+def make_pruner(config):
+    """The pruner stops a trial whose evaluation is below the median of the earlier trials'
+    evaluations at the same step. Median rather than successive halving: every trial has the
+    same budget and reports at the same steps, which is what the median rule compares, and it
+    needs no resource schedule. No pruning before 5 trials have finished (a median of fewer is
+    noise), nor in the first third of a trial's first seed (early evaluations are all -200)."""
+    return optuna.pruners.MedianPruner(n_startup_trials=5,
+                                       n_warmup_steps=int(config['FINETUNE_STEPS'] * (1 / 3)))
 
 
 def open_study(config, pruner, search_space):
@@ -117,6 +128,38 @@ def run_until_full(study, objective, n_trials, config):
           + (f"; trials {running} are still running in other workers" if running else ""))
 
 
+def report_to_pruner(trial, step, value):
+    """trial.report(value, step), and the trial's heartbeat (see rerun_lost_trials). A trial's
+    last evaluation can share its step with the one before it (steps are rounded down to
+    EVAL_INTERVAL): Optuna keeps the first value and warns of the second, as it should here."""
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        trial.report(value, step)
+    trial.set_user_attr('heartbeat', time.time())
+
+
+def best_completed_trial(study, config):
+    """The study's best trial, said in a line; refuses a study whose trials all failed or were
+    pruned."""
+    best = best_trial(study)
+    if best is None:
+        raise UsageError(f"STORAGE={config['STORAGE']}: no trial of study "
+                         f"'{config['STUDY_NAME']}' completed (all pruned or failed)")
+    print(f"Best trial {best.number}: greedy mean return {best.value:.1f}; " + format_flags(best.params))
+    return best
+
+
+@contextlib.contextmanager
+def noting_divergence(trial):
+    """Writes a TrainingDiverged raised in the block on the trial (its user attribute 'failure',
+    which counted_trials reads: a diverged trial uses up the budget), and raises it on."""
+    try:
+        yield
+    except TrainingDiverged as e:
+        trial.set_user_attr('failure', str(e))
+        raise
+
+
 def refuse_past_the_budget(trial, n_trials):
     """Two workers that both see n_trials - 1 trials both start one: the later one stops here,
     so that the study ends with exactly n_trials (its FAIL does not count, see counted_trials)."""
@@ -186,14 +229,14 @@ def best_trial(study):
 
 
 def save_study_plots(study, config):
-    """The optimisation history and the flags' importances, as PNGs next to the study."""
+    """The optimisation history and the flags' importances, as PNGs next to the study; each
+    path said in a line."""
     import matplotlib               # imported here: only a study needs it
     matplotlib.use('Agg')           # no display
     import matplotlib.pyplot as plt
     from optuna.visualization import matplotlib as plots
     storage = config['STORAGE']
     folder = os.path.dirname(storage) if storage.endswith('.log') else os.path.dirname(config['MODEL_PATH'])
-    paths = []
     complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
     for kind, plot in (('history', plots.plot_optimization_history),
                        ('importances', plots.plot_param_importances)):
@@ -206,5 +249,4 @@ def save_study_plots(study, config):
         figure.set_size_inches(8, 5)
         atomic_write(path, lambda f: figure.savefig(f, format='png', dpi=100, bbox_inches='tight'))
         plt.close(figure)
-        paths.append(path)
-    return paths
+        print(f"Saved {path}")

@@ -5,8 +5,7 @@ checkpoint at every evaluation, the training log's rows, the progress lines and 
 import contextlib
 import time
 
-import gymnasium as gym
-
+from plumbing.envs import reward_threshold
 from plumbing.progress import Progress, ctrl_c_deferred, progress_line
 
 
@@ -28,7 +27,7 @@ class TrainingRun:
         config = trainer.config
         self.trainer, self.save_model, self.log, self.on_evaluation = trainer, save_model, log, on_evaluation
         self.max_episodes, self.max_env_steps, self.max_seconds = budgets
-        self.threshold = gym.spec(config['ENV_ID']).reward_threshold
+        self.threshold = reward_threshold(config['ENV_ID'])
         # An evaluation may give up below the lower of the two marks, so that the log still
         # shows when the env's threshold was first reached.
         stop = config['STOP_RETURN']

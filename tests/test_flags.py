@@ -15,7 +15,7 @@ def test_defaults_are_the_flags_at_the_top_of_the_file():
     config = main.parse_flags([])
     assert config['TRAIN'] is True and config['FINETUNE'] is False
     assert config['GAMMA'] == main.GAMMA and config['MODEL_PATH'] == 'model/model.pth'
-    assert 'UPDATE_CHUNK' not in config and 'OPTIONAL_FLAGS' not in config
+    assert 'POLICY_CLASSES' not in config and 'VARIANTS' not in config and 'FLAGS' not in config
 
 
 def test_values_are_typed_by_the_default():

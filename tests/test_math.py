@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import main
+from plumbing import episodes as episodes_module
 
 
 @pytest.mark.parametrize('gamma', [0.0, 0.5, 0.99, 1.0])
@@ -64,7 +65,7 @@ def test_only_cut_episodes_bootstrap_from_the_value_of_their_last_state(tiny, bo
                                  torch.device('cpu'))
     rng = np.random.default_rng(0)
     cut, reached = episode(5, False, rng), episode(3, True, rng)
-    got = trainer.final_values([cut, reached, cut])
+    got = main.final_values([cut, reached, cut], trainer.value_network, trainer.config, trainer.device)
     with torch.no_grad():
         v = trainer.value_network(torch.from_numpy(cut.final_observation[None]))[0].item()
     want = v * trainer.config['RETURN_SCALE'] if bootstrap else 0.0
@@ -219,7 +220,7 @@ def test_policy_takes_raw_observations_and_returns_probabilities():
 def test_update_is_the_same_in_chunks(tiny, monkeypatch):
     """Splitting a long batch into chunks leaves the update as it is (gradient accumulation)."""
     def one_update(chunk):
-        monkeypatch.setattr(main, 'UPDATE_CHUNK', chunk)
+        monkeypatch.setattr(episodes_module, 'UPDATE_CHUNK', chunk)
         trainer = main.build_trainer(main.parse_flags(tiny), torch.device('cpu'))
         rng = np.random.default_rng(0)
         episodes = [episode(T, terminated, rng) for T, terminated in ((700, True), (300, False), (1000, True))]
