@@ -913,7 +913,7 @@ def run(config):
             policy = train_policy(config, device, summary)
     else:
         policy = load_policy(config['MODEL_PATH']).to(device)
-        config = {**config, 'ENV_ID': policy.env_id}    # the env it was trained on, whatever ENV_ID says
+        config = config.updated({'ENV_ID': policy.env_id}, config['MODEL_PATH'])   # trained on it
         print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {policy.env_id})")
     evaluate_and_film(policy, config, device, summary)
     return summary

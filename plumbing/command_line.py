@@ -109,15 +109,21 @@ def parse_value(name, text, default):
                          + (" or None" if name in OPTIONAL_FLAGS else "")) from None
 
 
-def flag_origin_lines(config, file_flags):
-    """What a run prints before it starts: each flag whose value is not the one main.py's line
-    gives it, grouped by what set it, and the variant values that an edited line overruled."""
+def changes_by_origin(config, file_flags):
+    """{what set them: ['NAME=value', ...]} for each flag whose value is not main.py's line's."""
     by_origin = {}
     for name, value in config.items():
         if name in file_flags and value != file_flags[name]:
             origin = config.origins.get(name, 'the code that called run()')
             by_origin.setdefault(origin, []).append(f"{name}={format_value(value)}")
-    lines = [f"  {origin}: {', '.join(flags)}" for origin, flags in by_origin.items()]
+    return by_origin
+
+
+def flag_origin_lines(config, file_flags):
+    """What a run prints before it starts: each flag whose value is not the one main.py's line
+    gives it, grouped by what set it, and the variant values that an edited line overruled."""
+    lines = [f"  {origin}: {', '.join(flags)}"
+             for origin, flags in changes_by_origin(config, file_flags).items()]
     for name, (variant, value) in config.overruled.items():
         lines.append(f"  main.py's own line, over {variant}: {name}={format_value(config[name])} "
                      f"(the variant's: {format_value(value)})")

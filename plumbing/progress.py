@@ -8,6 +8,7 @@ import threading
 import numpy as np
 import torch
 
+from plumbing.command_line import changes_by_origin
 from plumbing.envs import make_env
 
 
@@ -133,13 +134,14 @@ def show_episodes(policy_network, env_id, n_episodes, first_seed, device='cpu'):
 
 
 def print_summary(config, file_flags, summary, files, policy_name, threshold):
-    """The run in a few lines: what was trained, how long, how well, and the files written."""
-    changed = [f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-               for k, v in config.items() if k in file_flags and v != file_flags[k]]
+    """The run in a few lines: what was trained, with which flags not as main.py's lines set them
+    (and what set them), how long, how well, and the files written."""
+    changed = '; '.join(f"{', '.join(flags)} ({origin})"
+                        for origin, flags in changes_by_origin(config, file_flags).items())
     result = summary['evaluation']
     print("Summary:")
     print(f"  {'trained' if config['TRAIN'] else 'evaluated'} {policy_name} on {config['ENV_ID']}; "
-          f"flags changed: {', '.join(changed) or 'none'}")
+          f"flags changed: {changed or 'none'}")
     if config['TRAIN']:
         resumed = summary['env_steps'] - summary['env_steps_this_run']
         print(f"  {summary['env_steps_this_run']:,} env steps in {summary['train_seconds']:.0f} s of "
