@@ -906,10 +906,9 @@ def run(config):
                   f"python main.py LOAD_PARAMS=True PARAMS_PATH={config['PARAMS_PATH']}")
             return {'config': plain_config(config), 'tuned': tuned}
     summary = {'config': plain_config(config)}
-    if config['TRAIN']:
-        config = choose_hyperparameters(config, tuned)
-        # No second run may write this run's checkpoint, log or curve while it trains.
+    if config['TRAIN']:       # no second run may write this run's checkpoint, log or curve
         with files.held_for_writing(training_files(config)):
+            config = choose_hyperparameters(config, tuned)
             policy = train_policy(config, device, summary)
     else:
         policy = load_policy(config['MODEL_PATH']).to(device)
