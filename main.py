@@ -423,7 +423,7 @@ def reinforce_loss(policy_network, observations, actions, advantages, entropy_co
     log_prob = pi.log_prob(actions)            # log pi(a_t|s_t)
     entropy = pi.entropy().mean()
     # The article summed over the steps; the mean keeps the step size the same whether a batch
-    # holds thousands of steps (early) or a few hundred (late).
+    # holds thousands of steps (early, long episodes) or a few hundred (late).
     return -(log_prob * advantages).mean() - entropy_coef * entropy, entropy
 
 
@@ -441,7 +441,7 @@ def compute_advantages(returns, baseline, normalize):
 def final_values(episodes, value_network, config, device):
     """G_T of every episode: 0 where it reached the goal, V(s_T) where the training time limit
     cut it (BOOTSTRAP_CUT). A time limit is not the task's end: counting the missing tail as 0
-    made the last few hundred steps before every cut look nearly free, and early on most are cut."""
+    makes the last few hundred steps before a cut look nearly free."""
     values = [0.0] * len(episodes)
     cut = [i for i, e in enumerate(episodes) if not e.terminated]
     if config['BOOTSTRAP_CUT'] and config['BASELINE'] and cut:
@@ -462,7 +462,7 @@ def average_into(average, network, weight):
 def recent_steps(episodes, updates, max_lag):
     """1 for each step sampled by a policy at most max_lag updates older than this one, 0 for
     older ones, which then add nothing to the gradient: REINFORCE assumes that pi itself chose
-    every a_t, but an episode goes on through many updates (early ones last thousands of steps)."""
+    every a_t, but a long episode goes on through many updates."""
     lag = updates - torch.from_numpy(np.concatenate([e.sampled_by for e in episodes]))
     return (lag <= max_lag).float()
 
@@ -536,7 +536,7 @@ class REINFORCE:
     def collect_episodes(self, n_episodes, max_steps=None, max_env_steps=float('inf')):
         """Steps all envs in lockstep until n_episodes have finished (or fewer that hold max_steps
         env steps, or the max_env_steps budget is spent) and returns them. Each env starts anew as
-        soon as its episode ends, so none waits for the slowest (a random walk takes 45k steps).
+        soon as its episode ends, so none waits for the slowest (early episodes are long-tailed).
         Episodes still running go on into the next batch; their first steps were sampled by a
         policy some updates older (the lag), which we accept to keep every env busy."""
         if self.observations is None:

@@ -6,8 +6,8 @@ waiting for a confirmed -100.
 
 VARIANT is one of VARIANTS below. Each run is main.py's, as in time_to_solve.py (whose table
 this prints), until its first periodic evaluation at or above the env's threshold; from there
-on the variant's change applies. None of them is a flag of main.py: none helped (README:
-Time to solve).
+on the variant's change applies. None of them is a flag of main.py (benchmarks/README.md,
+late_phase).
 """
 import os
 import sys

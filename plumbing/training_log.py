@@ -11,9 +11,9 @@ import numpy as np
 from plumbing.files import atomic_write
 from plumbing.progress import episode_means
 
-# The best greedy mean return there is over MountainCar-v0's starts, about -97.7 (README: the
-# best there is; main.py does not compute it): a curve's ceiling, which an evaluation of 100
-# starts can pass when its starts are easy ones. None where we know of none.
+# The best mean return there is over MountainCar-v0's starts acting at every step, about -97.7
+# (benchmarks/optimum.py --repeat 1 searches it out; main.py does not): a curve's ceiling, which an
+# evaluation of 100 starts can pass when its starts are easy ones. None where we know of none.
 BEST_GREEDY_RETURN = {'MountainCar-v0': -97.7}
 
 

@@ -36,7 +36,7 @@ def test_same_seed_same_run(tiny):
 
 
 def test_evaluations_do_not_touch_the_learning(tiny):
-    # benchmarks/first_threshold.py and the README's EVAL_INTERVAL figures rest on this: how often
+    # benchmarks/first_threshold.py and every figure measured with another EVAL_INTERVAL rest on this: how often
     # a run evaluates changes what it sees of the policy, not the policy
     often, seldom = tiny_trainer(tiny, 'EVAL_INTERVAL=500'), tiny_trainer(tiny, 'EVAL_INTERVAL=3000')
     assert len(often.history) > len(seldom.history) >= 1
