@@ -742,8 +742,8 @@ class Optimizer:
         self.device = device
 
     def suggest_flags(self, trial):
-        """The tuned flags' values for this trial (the article's suggest_loguniform and
-        suggest_uniform are deprecated: suggest_float)."""
+        """The tuned flags' values for this trial (suggest_float: the article's log-uniform and
+        uniform suggest calls are deprecated)."""
         return {name: trial.suggest_categorical(name, space) if isinstance(space, list)
                 else trial.suggest_float(name, *space, log=True)
                 for name, space in self.SEARCH_SPACE.items()}
