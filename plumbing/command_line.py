@@ -1,8 +1,8 @@
 """The flags of a run: `python main.py NAME=value ...` over main.py's own lines and the variants,
 typed and checked before any work, and `--help`.
 
-A run's config is main.py's flags as its lines set them (FILE below), then the values of the
-variant that ENV_ID or POLICY selects (VARIANT), then NAME=value from the command line. A variant
+A run's config is main.py's flags as its lines set them, then the values of the variant that
+ENV_ID or POLICY selects (main.py's VARIANTS), then NAME=value from the command line. A variant
 sets a flag only while the flag's line still holds the value the variant was written against, so
 an edit of main.py always wins over a variant; the run prints every flag that is not as main.py's
 lines set it, and what set it.

@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import jupytext
-import pytest
 import torch
 
 import main
