@@ -8,9 +8,9 @@ Run:   python main.py                      (train, evaluate, save model/model.pt
 
 A laptop CPU teaches the car to cross the mountain by the Gym criterion (a greedy mean return
 >= -110 on the standard 200-step env) in seconds, and stops at a confirmed -100 in under a
-minute. The file follows the article's sections in order, each a `# %%` cell (VS Code, PyCharm,
-Spyder and jupytext open it as a notebook). Every departure from the article says why (README.md
-lists them); what a real run needs besides is in the package plumbing/, which you need not open.
+minute. The file follows the article's sections, each a `# %%` cell (a notebook in VS Code,
+PyCharm, Spyder or jupytext). All that a run learns with is here, each departure from the article
+with its reason; the package plumbing/ holds the rest of a real run (files, logs, the study's store).
 """
 
 import contextlib
@@ -29,27 +29,21 @@ import torch.optim as optim
 from torch.distributions import Categorical, Independent, Normal
 
 # What a real run needs besides the article: plumbing/__init__.py says which module holds what.
-from plumbing import checkpoints, command_line, files
-from plumbing.command_line import (check_config, flag_names, flag_origin_lines, format_flags,
-                                   help_text, plain_config, ran_as_script, script_arguments)
-from plumbing.cpu import onednn, torch_threads
-from plumbing.envs import ActionRepeat, action_dim, make_env, make_envs, reward_threshold, wrapper
-from plumbing.episodes import EpisodeRecorder, chunks
-from plumbing.errors import TrainingDiverged, UsageError, check_finite
-from plumbing.preflight import check_before_any_work, training_files, written_flags
-from plumbing.progress import Progress, print_summary, show_episodes, training_line, verdict_line
-from plumbing.study import (best_completed_trial, make_pruner, noting_divergence, open_study,
-                            refuse_past_the_budget, report_to_pruner, run_until_full,
-                            save_study_plots)
-from plumbing.training_log import explained_variance, open_training_log
+from plumbing import checkpoints, command_line, files, preflight, progress, training_log
+from plumbing import study as studies
+from plumbing.cpu import choose_device, onednn, torch_threads
+from plumbing.envs import action_dim, gym_make, make_envs, observed, reward_threshold, wrapper
+from plumbing.episodes import EpisodeRecorder, chunks, recent_steps
+from plumbing.errors import Interrupted, TrainingDiverged, UsageError, check_finite
 from plumbing.training_run import TrainingRun
 
 
 # %% 4.1 Setting up the environment and hyperparameters: the flags
 # Edit them here, or override any of them for one run:  python main.py NAME=value ...
 # Paths are relative to the working directory (the article's, to main.py's folder).
+# This cell comes first, as in the article's own listing; the sections of 3 follow.
 
-# The article's flags, and what its code fixed: the env, the network, the device
+# The article's flags
 TRAIN = True                  # True: train a policy; False: load MODEL_PATH and evaluate it
 FINETUNE = False              # True: run (or join) the Optuna study (4.4) first, save PARAMS_PATH
 SAVE_MODEL = True             # True: write the checkpoint to MODEL_PATH during and after training
@@ -57,39 +51,45 @@ SAVE_VIDEO = True             # True: record one greedy episode to VIDEO_PATH (a
 RENDER_MODE = None            # None: no window; 'human': show greedy episodes (article: 'rgb_array')
 TRAINING_EPISODES = 100_000   # most training episodes (article: 1,000); a run stops far sooner
 FINETUNE_TRIALS = 40          # trials of the study, counted across all its workers (article: 100)
-GAMMA = 0.998                 # discount factor gamma in G_t = r_t + gamma * G_{t+1} (article: 0.99)
+GAMMA = 0.998                 # discount per env step: an action held k steps, gamma^k (article: 0.99)
 LEARNING_RATE = 1.06e-3       # Adam learning rate of the policy network (article: 1e-3)
+# What its code fixed: the env, the network, the device, the seed
 ENV_ID = 'MountainCar-v0'     # the Gymnasium env; 'MountainCarContinuous-v0': the Gaussian policy
 POLICY = 'mlp'                # 'mlp': feed-forward (4.2); 'lstm', 'cnn': recurrent, convolutional
 HIDDEN_DIM = 128              # units in each hidden layer (the article: 128)
-HIDE_VELOCITY = False         # True: the networks see the position only (for POLICY='lstm')
 DEVICE = 'auto'               # 'auto' (cpu; for POLICY='cnn', cuda if any), 'cpu', 'cuda', 'mps'
-
-# What makes REINFORCE work on MountainCar, each measured (README: How it works)
-TRAIN_TIME_LIMIT = 5_000      # steps before a training episode is cut off; None: never (article)
+SEED = 0                      # seeds python, numpy, torch, the action sampler and the training envs
+# Why REINFORCE works here (README: How it works has the rest, each measured)
 ACTION_REPEAT = 8             # each action is held for this many env steps (article: 1)
-BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of the cut; False: 0
+TRAIN_TIME_LIMIT = 5_000      # steps before a training episode is cut off; None: never (article)
 NUM_ENVS = 8                  # environments stepped side by side, one batched forward pass
+BASELINE = True               # True: subtract a learned value baseline V(s) from the return
+ENTROPY_COEF = 0.0483         # weight of the entropy bonus that keeps the policy exploring
+STOP_RETURN = -100.0          # stop once an evaluation averages at least this; None: never
+
+
+# %% The rest of the flags: REINFORCE's other changes, and the run's settings
+# Still flags, edited and overridden as those above; a reader of the article need not touch them.
+
+# REINFORCE's other changes, each measured (README: How it works)
 EPISODES_PER_UPDATE = 4       # update once this many episodes have finished (the article: 1) ...
 UPDATE_STEPS = 512            # ... or once the finished ones hold this many env steps; None: no cap
+BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of the cut; False: 0
 MAX_LAG = None                # learn only from steps sampled <= this many updates ago; None: all
-BASELINE = True               # True: subtract a learned value baseline V(s) from the return
 VALUE_LEARNING_RATE = 9.82e-4  # Adam learning rate of the value network
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
 NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0, std 1
-ENTROPY_COEF = 0.0483         # weight of the entropy bonus that keeps the policy exploring
 POLICY_AVERAGE = 0.0821       # evaluate and save avg <- avg + this * (theta - avg); 1: theta itself
 SUCCESS_GUARD = True          # True: a batch where no episode reached the goal trains only H(pi)
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
+HIDE_VELOCITY = False         # True: the networks see the position only (for POLICY='lstm')
 INIT_STD = 1.0                # Gaussian policy (continuous actions): sigma before training
 
-# The run: seeds, budgets and the stop, files, the study's storage
-SEED = 0                      # seeds python, numpy, torch, the action sampler and the training envs
+# The run: threads, budgets, evaluations and the stop rule's details, seeds, files, the study
 THREADS = 2                   # CPU threads of PyTorch in an update (a run depends on it, as on SEED)
 VECTOR_ENV = True             # True: MountainCar-v0's cars as numpy arrays, all at once (same numbers)
 MAX_ENV_STEPS = 20_000_000    # most environment steps of training
 MAX_TRAIN_SECONDS = 540.0     # most seconds of training, checked after each update (< 10 min)
-STOP_RETURN = -100.0          # stop once an evaluation averages at least this; None: never
 CONFIRM_EPISODES = 1000       # greedy episodes, on fresh seeds, that must confirm STOP_RETURN
 EVAL_INTERVAL = 50_000        # evaluate (and print a line) every this many env steps
 EVAL_EPISODES = 100           # greedy episodes in each evaluation, on seeds never trained on
@@ -111,31 +111,36 @@ FINETUNE_SEED = 100           # the trials' first training seed (apart from SEED
 HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker: run it again
 
 # Every name above in capitals is a flag; nothing below is.
-FLAGS = flag_names(globals())
+FLAGS = command_line.flag_names(globals())
 
-# The variants. Another ENV_ID or POLICY was measured with other values of some flags, written
-# FLAG: (its value above, the variant's). A variant sets a flag only while its line above still
-# holds the first value, so an edit of yours always wins; a run prints each flag that is not as
-# the lines above set it, and what set it. All three start from the first Optuna study's flags.
-FIRST_STUDY = {'GAMMA': (0.998, 0.9964), 'LEARNING_RATE': (1.06e-3, 1.26e-3),
-               'VALUE_LEARNING_RATE': (9.82e-4, 1.15e-3), 'ENTROPY_COEF': (0.0483, 0.0074),
-               'POLICY_AVERAGE': (0.0821, 0.61), 'NUM_ENVS': (8, 4), 'EPISODES_PER_UPDATE': (4, 8),
-               'UPDATE_STEPS': (512, 1024), 'TRAIN_TIME_LIMIT': (5_000, 10_000), 'ACTION_REPEAT': (8, 4)}
-# a stop at -105, confirmed on 500 episodes, after at most 20 minutes of training
-SLOW = {'STOP_RETURN': (-100.0, -105.0), 'CONFIRM_EPISODES': (1000, 500),
-        'MAX_TRAIN_SECONDS': (540.0, 1200.0)}
+# The variants: another ENV_ID or POLICY was measured with other values of some flags, written
+# FLAG: (its value above, the variant's). A variant sets a flag only while its line above holds
+# the first value, so an edit of yours always wins; a run prints what set each flag.
+# What the three share: 4 envs, an update per 8 episodes or 1,024 env steps, each action held
+# for 4 steps, training episodes cut at 10,000, and the rates and gamma measured with those.
+FOUR_ENVS_HOLDING_4 = {'GAMMA': (0.998, 0.9964), 'LEARNING_RATE': (1.06e-3, 1.26e-3),
+                       'VALUE_LEARNING_RATE': (9.82e-4, 1.15e-3), 'ENTROPY_COEF': (0.0483, 0.0074),
+                       'POLICY_AVERAGE': (0.0821, 0.61), 'NUM_ENVS': (8, 4),
+                       'EPISODES_PER_UPDATE': (4, 8), 'UPDATE_STEPS': (512, 1024),
+                       'TRAIN_TIME_LIMIT': (5_000, 10_000), 'ACTION_REPEAT': (8, 4)}
+# What the two slower learners add: a stop at -105, confirmed on 500 episodes, within 20 minutes
+STOP_AT_105_WITHIN_20_MIN = {'STOP_RETURN': (-100.0, -105.0), 'CONFIRM_EPISODES': (1000, 500),
+                             'MAX_TRAIN_SECONDS': (540.0, 1200.0)}
 VARIANTS = {
-    # the Gaussian: its rewards are not all -1, so no evaluation may give up; its best is ~94
-    ('ENV_ID', 'MountainCarContinuous-v0'): {**FIRST_STUDY, 'ACTION_REPEAT': (8, 1),
-                                             'STOP_RETURN': (-100.0, 93.0), 'CONFIRM_EPISODES': (1000, 500),
+    # the Gaussian: its rewards are not all -1 (an energy cost, +100 at the flag), so no
+    # evaluation may give up; it stops at a confirmed 93, above the env's threshold of 90
+    ('ENV_ID', 'MountainCarContinuous-v0'): {**FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 1),
+                                             'STOP_RETURN': (-100.0, 93.0),
+                                             'CONFIRM_EPISODES': (1000, 500),
                                              'EVAL_GIVE_UP': (True, False)},
     # the LSTM: smaller steps, a bigger entropy bonus, bigger batches (at the MLP's, it collapsed)
-    ('POLICY', 'lstm'): {**FIRST_STUDY, **SLOW, 'LEARNING_RATE': (1.06e-3, 6e-4),
-                         'ENTROPY_COEF': (0.0483, 0.02), 'EPISODES_PER_UPDATE': (4, 16),
-                         'UPDATE_STEPS': (512, 4096)},
+    ('POLICY', 'lstm'): {**FOUR_ENVS_HOLDING_4, **STOP_AT_105_WITHIN_20_MIN,
+                         'LEARNING_RATE': (1.06e-3, 6e-4), 'ENTROPY_COEF': (0.0483, 0.02),
+                         'EPISODES_PER_UPDATE': (4, 16), 'UPDATE_STEPS': (512, 4096)},
     # the CNN: every step renders a frame, so fewer evaluation episodes, smaller learning rates
-    ('POLICY', 'cnn'): {**FIRST_STUDY, **SLOW, 'EVAL_EPISODES': (100, 20),
-                        'LEARNING_RATE': (1.06e-3, 2.5e-4), 'VALUE_LEARNING_RATE': (9.82e-4, 2.5e-4)},
+    ('POLICY', 'cnn'): {**FOUR_ENVS_HOLDING_4, **STOP_AT_105_WITHIN_20_MIN,
+                        'EVAL_EPISODES': (100, 20), 'LEARNING_RATE': (1.06e-3, 2.5e-4),
+                        'VALUE_LEARNING_RATE': (9.82e-4, 2.5e-4)},
 }
 
 
@@ -172,10 +177,10 @@ class Policy(nn.Module):
     """What REINFORCE and the evaluation ask of a policy network: distribution(states), pi(.|s)
     as a torch distribution (log_prob, entropy, mode); sample(states, rng); greedy(states); and
     start(n) before stepping n envs, forget(i) when env i starts anew (a feed-forward policy
-    remembers nothing: they do nothing). frames: it sees rendered frames, not states.
-    action_repeat: the env steps it holds each action for (ACTION_REPEAT), in every episode."""
-    frames = False
-    action_repeat = 1
+    remembers nothing: they do nothing)."""
+    frames = False          # True: it sees rendered frames, not states
+    action_repeat = 1       # the env steps it holds each action for (ACTION_REPEAT), in every episode
+    env_id = None           # the env it is trained on (build_networks and load_policy set both)
 
     def start(self, n_envs):
         pass
@@ -223,19 +228,18 @@ class PolicyNetwork(Policy):
 
 
 def sample_categorical(action_probs, rng):
-    """a ~ Categorical(action_probs) for every row, by inverse-CDF sampling with u ~ U(0, 1): a is
-    the number of actions whose cumulative probability is below u (the last one's, 1 up to
-    rounding, left out). The article called torch.multinomial once per step; numpy is faster."""
+    """a ~ Categorical(action_probs) for every row, by inverse-CDF sampling: with u ~ U(0, 1), a is
+    the number of actions whose cumulative probability is below u (the last, 1, left out). The
+    article called torch.multinomial once per step; numpy is faster."""
     u = rng.random((len(action_probs), 1))
     return (action_probs.cumsum(axis=1)[:, :-1] < u).sum(axis=1)
 
 
 class ValueNetwork(nn.Module):
     """V(s; w) ~ E[G_t | s_t = s] / RETURN_SCALE: the baseline b(s) of REINFORCE with baseline,
-    not in the article. Subtracting any b(s) leaves the policy gradient unbiased, as
-    E[grad log pi(a|s) * b(s)] = b(s) * grad sum_a pi(a|s) = 0, and a good one (the expected
-    return) removes most of the variance: what is left says whether an action did better or
-    worse than usual from that state."""
+    not in the article. Any b(s) leaves the policy gradient unbiased, as E[grad log pi(a|s) b(s)]
+    = b(s) grad sum_a pi(a|s) = 0, and a good one (the expected return) removes most of its
+    variance: what is left says whether an action did better or worse than usual from there."""
 
     def __init__(self, state_dim, hidden_dim=128, obs_low=None, obs_high=None):
         super().__init__()
@@ -324,7 +328,7 @@ class RNNPolicyNetwork(Policy):
     def step(self, x):
         """pi(.|s_1..s_t) for one step of every env, carrying the memory forward."""
         # oneDNN's set-up (~100 us a call) pays off over an update's long episodes, not over one
-        # step, which PyTorch's own loop runs three times faster (benchmarks/lstm_onednn.py).
+        # step, where PyTorch's own loop is faster (benchmarks/README.md: lstm_onednn).
         with onednn(enabled=False):
             logits, self.memory = self.logits(x.unsqueeze(0), self.memory)
         return Categorical(logits=logits.squeeze(0), validate_args=False)
@@ -339,8 +343,7 @@ class RNNPolicyNetwork(Policy):
 class CNNPolicyNetwork(PolicyNetwork):
     """3.1.1: pi(a|frames; theta), a convolutional network over the env's last two rendered
     frames, gray and 8 times smaller (plumbing/envs.py): one shows where the car is, two where it
-    is going. Only its layers before the logits differ from PolicyNetwork's. It is smaller than
-    the article's (the Atari network, three convolutions of 32, 64, 64 filters and 512 units:
+    is going. Smaller than the article's (the Atari network's 32, 64, 64 filters and 512 units:
     2.4M multiply-adds a frame here, against 0.7M), as the CPU that runs it also renders."""
     frames = True
 
@@ -384,10 +387,10 @@ POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyN
 
 
 def compute_discounted_rewards(rewards, gamma, final_value=0.0):
-    """3.2.2: the return G_t = sum_k gamma^k r_{t+k} for every step, in one backward pass. The
-    article's update_policy summed the series afresh at every step, O(T^2): minutes for one long
-    early episode; the recurrence is O(T). final_value is G_T, what the episode would still have
-    earned after its last step: 0 at the goal, V(s_T) where a time limit cut it."""
+    """3.2.2: the return G_t = sum_k gamma^k r_{t+k} for every step t of an episode, in one backward
+    pass (the article summed the series afresh at every step, O(T^2): minutes for a long early
+    episode). REINFORCE passes gamma = GAMMA^ACTION_REPEAT, the discount of one held action.
+    final_value is G_T: 0 at the goal, V(s_T) where a time limit cut the episode."""
     returns = np.empty(len(rewards), dtype=np.float32)
     cumulative_reward = final_value
     for t in reversed(range(len(rewards))):
@@ -415,10 +418,8 @@ class Episode:
 
 
 def reinforce_loss(policy_network, observations, actions, advantages, entropy_coef, lengths=None):
-    """The loss whose gradient is minus the REINFORCE estimate (3.3.1), and the mean entropy.
-
-    loss = -mean_t[ log pi(a_t|s_t) * A_t ] - beta * H,  with  H = -sum_a pi(a|s) log pi(a|s)
-    """
+    """The loss whose gradient is minus the REINFORCE estimate (3.3.1), and the mean entropy:
+    loss = -mean_t[ log pi(a_t|s_t) * A_t ] - beta * H,  with  H = -sum_a pi(a|s) log pi(a|s)"""
     pi = policy_network.distribution(observations, lengths)
     log_prob = pi.log_prob(actions)            # log pi(a_t|s_t)
     entropy = pi.entropy().mean()
@@ -459,28 +460,18 @@ def average_into(average, network, weight):
         a.lerp_(theta, weight)            # avg <- avg + w * (theta - avg)
 
 
-def recent_steps(episodes, updates, max_lag):
-    """1 for each step sampled by a policy at most max_lag updates older than this one, 0 for
-    older ones, which then add nothing to the gradient: REINFORCE assumes that pi itself chose
-    every a_t, but a long episode goes on through many updates."""
-    lag = updates - torch.from_numpy(np.concatenate([e.sampled_by for e in episodes]))
-    return (lag <= max_lag).float()
-
-
 class REINFORCE:
     """4.3: Monte-Carlo policy gradient (Williams, 1992), with a learned baseline. Each update
-    uses the episodes finished since the last: EPISODES_PER_UPDATE, or fewer once they hold
-    UPDATE_STEPS steps:   grad J(theta) ~ mean_t grad log pi(a_t|s_t) * (G_t - b(s_t))"""
+    uses the episodes finished since the last: EPISODES_PER_UPDATE, or fewer holding UPDATE_STEPS:
+        grad J(theta) ~ mean_t grad log pi(a_t|s_t) * (G_t - b(s_t)),
+        G_t = r_t + gamma^k * G_{t+1},  k = ACTION_REPEAT env steps in an agent's step t"""
 
     def __init__(self, envs, policy_network, value_network, config, device):
-        self.envs = envs
-        self.policy_network = policy_network
+        self.envs, self.config, self.device = envs, config, device
+        self.policy_network, self.value_network = policy_network, value_network
         # The policy that evaluations score and the checkpoint saves: a running (Polyak) average
         # of the trained weights, which each noisy update moves less than it moves them.
         self.average_policy = copy.deepcopy(policy_network)
-        self.value_network = value_network
-        self.config = config
-        self.device = device
         # GAMMA discounts one env step; a step of the agent holds ACTION_REPEAT of them, so its
         # discount is gamma^k: the returns look as far ahead in env steps whatever k is.
         self.gamma = config['GAMMA'] ** config['ACTION_REPEAT']
@@ -495,20 +486,21 @@ class REINFORCE:
         self.episode = self.env_steps = self.updates = 0   # finished episodes, env steps, updates
         self.validation_episodes, self.history = 0, []     # validation seeds used, evaluations
         self.observations = self.recorders = None          # each env's state and episode so far
+        self.pending = []          # finished episodes of the batch being collected
         # The article's __init__ also loaded MODEL_PATH whenever it existed, so that every run
         # silently went on from the last one; here that is RESUME=True (load_checkpoint).
 
     def train(self, max_episodes, max_env_steps, max_seconds, save_model=True, quiet=False,
               on_evaluation=None, log=None):
-        """Collect, update, evaluate, stop: until a budget is spent or STOP_RETURN is confirmed.
-        The article printed a line per episode, saved every 5 and called gc.collect() after each;
-        late in a run hundreds of episodes end every second. A line and a checkpoint come with
-        each evaluation instead (plumbing/training_run.py: the budgets, stop rule, log, arguments)."""
+        """Collect, update, evaluate, stop: until STOP_RETURN is confirmed or a budget is spent;
+        returns the evaluations (the article: the mean training reward, which its 4.4 scored). Not
+        a print per episode, a save every 5 and gc.collect(): a line and a checkpoint with each
+        evaluation (TrainingRun, plumbing/training_run.py: budgets, lines, log, Ctrl-C)."""
         config = self.config
         with TrainingRun(self, (max_episodes, max_env_steps, max_seconds), save_model, quiet, log,
                          on_evaluation) as run:
-            while not run.over:
-                run.stop_if_interrupted()     # a Ctrl-C stops the run here, between two updates
+            while not run.over:               # until solved, or a budget is spent
+                run.stop_if_interrupted()     # Ctrl-C or SIGTERM stops the run here, between updates
                 # Collect: run the policy until enough episodes have finished ...
                 episodes = self.collect_episodes(config['EPISODES_PER_UPDATE'],
                                                  config['UPDATE_STEPS'], max_env_steps)
@@ -516,11 +508,22 @@ class REINFORCE:
                 # ... update it on them (none, once the step budget ran out mid-batch) ...
                 with torch_threads(config['THREADS']):
                     stats = self.update_policy(episodes) if episodes else None
-                # ... evaluate it, at the first update after every EVAL_INTERVAL env steps ...
+                # ... evaluate it at the first update after every EVAL_INTERVAL env steps ...
                 result = self.validate(pass_mark=run.pass_mark) if run.evaluation_due() else None
-                # ... and stop once an evaluation's STOP_RETURN is confirmed, or a budget is spent.
-                run.after_update(episodes, stats, result)
+                # ... and stop once an evaluation reaches STOP_RETURN and fresh seeds confirm it.
+                confirmation = self.confirm(result) if result is not None else None
+                solved = confirmation is not None and confirmation['mean'] >= config['STOP_RETURN']
+                run.after_update(episodes, stats, result, confirmation, solved)
         return self.history
+
+    def confirm(self, result):
+        """The stop rule's check of an evaluation at STOP_RETURN or above: CONFIRM_EPISODES more
+        on fresh validation seeds, as the best of many noisy evaluations overstates the policy
+        (100 greedy returns have a standard error of about 1.1; 1,000, about 0.35). None: below."""
+        stop = self.config['STOP_RETURN']
+        if stop is None or result['mean'] < stop:
+            return None
+        return self.validate(self.config['CONFIRM_EPISODES'], pass_mark=stop)
 
     def validate(self, n_episodes=None, pass_mark=None):
         """A greedy evaluation on the next n_episodes (EVAL_EPISODES) validation seeds: fresh
@@ -534,18 +537,19 @@ class REINFORCE:
                                first_seed, self.device, pass_mark, vector=self.config['VECTOR_ENV'])
 
     def collect_episodes(self, n_episodes, max_steps=None, max_env_steps=float('inf')):
-        """Steps all envs in lockstep until n_episodes have finished (or fewer that hold max_steps
-        env steps, or the max_env_steps budget is spent) and returns them. Each env starts anew as
-        soon as its episode ends, so none waits for the slowest (early episodes are long-tailed).
-        Episodes still running go on into the next batch; their first steps were sampled by a
-        policy some updates older (the lag), which we accept to keep every env busy."""
+        """Steps all envs in lockstep until n_episodes have finished (or fewer holding max_steps env
+        steps) and returns them. Each env starts anew as soon as its episode ends; episodes still
+        running go on into the next batch (sampled partly by an older policy: the lag). Where the
+        max_env_steps budget runs out first: none, and the batch waits in self.pending."""
         if self.observations is None:
             self.start_envs()
-        finished, finished_steps = [], 0
-        while (len(finished) < n_episodes and (max_steps is None or finished_steps < max_steps)
-               and self.env_steps < max_env_steps):
+        finished = self.pending
+        finished_steps = sum(e.env_steps for e in finished)
+        while len(finished) < n_episodes and (max_steps is None or finished_steps < max_steps):
+            if self.env_steps >= max_env_steps:
+                return []
             # REINFORCE: a_t ~ pi(.|s_t), then the env's s_{t+1} and r_t. ADDED: in every env at
-            # once, each action held for ACTION_REPEAT env steps.
+            # once, each action held for ACTION_REPEAT env steps (ActionRepeat, in 4.5).
             actions = self.sample_actions(self.observations)
             next_observations, rewards, terminated, truncated, env_steps = self.envs.step(actions)
             self.env_steps += int(env_steps.sum())
@@ -563,6 +567,7 @@ class REINFORCE:
                     self.policy_network.forget(i)   # a recurrent policy's memory of env i
                     next_observations[i] = self.envs.reset_one(i)
             self.observations = next_observations
+        self.pending = []
         return finished
 
     def start_envs(self):
@@ -626,7 +631,7 @@ class REINFORCE:
         lag = np.mean([self.updates - e.sampled_by[0] for e in episodes])
         self.updates += 1
         return {'entropy': entropy, 'lag': lag, 'value_loss': value_loss,
-                'explained_variance': explained_variance(returns, baseline, config['BASELINE'])}
+                'explained_variance': training_log.explained_variance(returns, baseline, config['BASELINE'])}
 
     def fit_baseline(self, observations, returns, lengths):
         """b(s_t) = V(s_t) * RETURN_SCALE for every step (zero without a baseline), and the
@@ -649,7 +654,7 @@ class REINFORCE:
 
     def load_checkpoint(self, path):
         """RESUME=True: the run saved at path, to go on exactly where it stopped."""
-        checkpoints.load(self, path)
+        checkpoints.load(self, path, Episode)
 
 
 # %% Evaluation and the video: the standard env (200-step limit, its own reward), greedy actions
@@ -664,12 +669,12 @@ def greedy_actions(policy_network, observations, device):
 
 def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu', pass_mark=None,
                     progress=None, vector=False):
-    """Greedy returns of n_episodes episodes of the unmodified env (its 200-step limit, its
-    reward), on seeds first_seed, first_seed + 1, ..., side by side (vector=True: the vector env,
-    the same numbers). With a pass_mark, it gives up once the mean can no longer reach it: every
-    reward of MountainCar-v0 is -1, so a return so far bounds the final one from above (an
-    untrained policy's evaluation ends after 111 steps, not 200). progress: counts the steps."""
-    envs = make_envs(n_episodes, env_id, policy_network.frames, policy_network.action_repeat, vector)
+    """Greedy returns of n_episodes episodes of the unmodified env (its 200-step limit, its reward)
+    on seeds first_seed, first_seed + 1, ..., side by side (vector=True: the vector env, the same
+    numbers). With a pass_mark, it gives up once the mean can no longer reach it: every reward of
+    MountainCar-v0 is -1, so a return so far bounds the final one. progress: counts the steps."""
+    envs = make_envs(n_episodes, make_env, env_id, policy_network.frames, policy_network.action_repeat,
+                     vector)
     observations = envs.reset(range(first_seed, first_seed + n_episodes))
     returns = np.zeros(n_episodes)
     reached_goal = np.zeros(n_episodes, dtype=bool)
@@ -699,19 +704,12 @@ def load_policy(path):
 
 
 def record_video(policy_network, env_id, path, seed, device='cpu'):
-    """Writes one greedy episode as an mp4 (or a GIF) with imageio; returns its number of frames.
-    The article's VideoRecorder is gone from Gymnasium 1.x; we render rgb_array frames."""
-    env = make_env(env_id, policy_network.frames, policy_network.action_repeat,
-                   render_mode='rgb_array')
-    observation, _ = env.reset(seed=seed)
-    policy_network.start(1)
-    frames = [env.render()]
-    wrapper(env, ActionRepeat).film = frames    # every env step's frame, not only each action's
-    done = False
-    while not done:
-        action = greedy_actions(policy_network, observation[None], device)[0]
-        observation, _, terminated, truncated, _ = env.step(action)
-        done = terminated or truncated
+    """Writes one greedy episode, a frame per env step, as an mp4 (or a GIF) with imageio; returns
+    its number of frames. The article's VideoRecorder, which filmed training, is gone from
+    Gymnasium 1.x; here the trained policy is filmed from gymnasium's rgb_array frames."""
+    env = make_env(env_id, policy_network.frames, policy_network.action_repeat, render_mode='rgb_array')
+    frames = wrapper(env, ActionRepeat).film = []     # every env step's frame, not each action's
+    progress.play_greedy(policy_network, env, seed, device, film=frames)
     env.close()
     files.write_video(path, frames, fps=env.metadata.get('render_fps', 30))
     return len(frames)
@@ -722,10 +720,9 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
 
 class Optimizer:
     """4.4: the article's Optuna wrapper (not a torch optimizer: REINFORCE builds its own Adam).
-    The article reused one network for every trial, so each started where the last stopped, and
-    kept its study in memory, lost with the process. Here every trial trains fresh networks, and
-    the study lives in STORAGE: a rerun continues it, and every `python main.py FINETUNE=True` on
-    it is one more worker. A trial's score: the greedy mean return on validation seeds after
+    The article reused one network for every trial and kept its study in memory; here every
+    trial trains fresh networks, and the study lives in STORAGE, which a rerun continues and any
+    number of workers share. A trial's score: the greedy mean return on validation seeds after
     FINETUNE_STEPS env steps, averaged over FINETUNE_SEEDS training seeds (luck is worth points)."""
 
     # (low, high): drawn on a log scale; a list: the values to try. Every default lies inside.
@@ -753,7 +750,7 @@ class Optimizer:
         # together draw different flags, and a study with one worker is the same on every rerun.
         trial.study.sampler = optuna.samplers.TPESampler(seed=self.config['SEED'] * 100_000
                                                          + trial.number)
-        refuse_past_the_budget(trial, self.config['FINETUNE_TRIALS'])
+        studies.refuse_past_the_budget(trial, self.config['FINETUNE_TRIALS'])
         # Every trial spends its whole budget, FINETUNE_STEPS env steps a seed (the article: 100
         # episodes, which shrink from thousands of steps to ~110), and evaluates in full (no
         # EVAL_GIVE_UP: a given-up evaluation is only a bound, and the pruner compares values).
@@ -762,37 +759,28 @@ class Optimizer:
         scores = []
         for k in range(config['FINETUNE_SEEDS']):
             trainer = build_trainer({**config, 'SEED': config['FINETUNE_SEED'] + k}, self.device)
-            with noting_divergence(trial), contextlib.closing(trainer.envs):
+            with studies.noting_divergence(trial), contextlib.closing(trainer.envs):
                 trainer.train(config['TRAINING_EPISODES'], config['FINETUNE_STEPS'],
                               config['MAX_TRAIN_SECONDS'], save_model=False, quiet=True,
-                              on_evaluation=lambda record: self.report(trial, k, record))
+                              on_evaluation=lambda r: studies.report_evaluation(trial, k, r, config))
             # on CONFIRM_EPISODES validation seeds: the same ones for every trial
             scores.append(trainer.validate(config['CONFIRM_EPISODES'])['mean'])
         trial.set_user_attr('scores', scores)
         return float(np.mean(scores))
-
-    def report(self, trial, seed_index, record):
-        """Hands an evaluation to the pruner, at its step after the trial's earlier seeds' steps,
-        rounded down to EVAL_INTERVAL so that trials of all batch sizes compare at one step."""
-        interval = self.config['EVAL_INTERVAL']
-        step = seed_index * self.config['FINETUNE_STEPS'] + record['env_steps'] // interval * interval
-        report_to_pruner(trial, step, record['mean'])     # and the trial's heartbeat
-        if trial.should_prune():
-            raise optuna.TrialPruned(f"pruned at step {step:,}")
 
     def optimize(self, n_trials=100, save_params=True):
         """Runs trials until the study holds n_trials (this worker's and every other's), then
         saves the best flags to PARAMS_PATH and the study's plots, and returns the flags."""
         config = self.config
         optuna.logging.set_verbosity(optuna.logging.ERROR)   # run_until_full prints a line a trial
-        # A median pruner stops a trial below the median of the others at the same step
-        study = open_study(config, make_pruner(config), self.SEARCH_SPACE)   # STORAGE's, shared
-        run_until_full(study, self.objective, n_trials, config)    # every worker's trials count
-        best = best_completed_trial(study, config)     # the article: study.best_params
+        # STORAGE's study, shared; a median pruner stops a trial below the others at the same step
+        study = studies.open_study(config, studies.make_pruner(config), self.SEARCH_SPACE)
+        studies.run_until_full(study, self.objective, n_trials, config)    # every worker's trials count
+        best = studies.best_completed_trial(study, config)     # the article: study.best_params
         if save_params:
             files.save_params_file(config['PARAMS_PATH'], best.params)
             print(f"Saved its flags to {config['PARAMS_PATH']}")
-            save_study_plots(study, config)
+            studies.save_study_plots(study, config)
         return dict(best.params)
 
 
@@ -808,7 +796,7 @@ def choose_hyperparameters(config, tuned_params=None):
         print(f"Training with lr={config['LEARNING_RATE']:.3g}, gamma={config['GAMMA']:.5g} "
               f"(from the flags)")
         return config
-    print(f"Training with the tuned flags from {source}: {format_flags(params)}")
+    print(f"Training with the tuned flags from {source}: {command_line.format_flags(params)}")
     return config.updated(params, source)
 
 
@@ -820,22 +808,34 @@ def load_params(path, config):
 # %% 4.5 Running the training process: the device, the env, the networks, the trainer
 
 
-def choose_device(name, policy='mlp'):
-    """The device, and why it was chosen. (The article's `'cuda' if available else 'mps'`
-    crashed on a machine with neither.)"""
-    if name == 'auto' and policy == 'cnn':
-        if torch.cuda.is_available():
-            return torch.device('cuda'), "auto: the CNN's convolutions over frames run faster on a GPU"
-        return torch.device('cpu'), "auto: no CUDA device here for the CNN"
-    if name == 'auto':
-        # 128-unit MLPs (or an LSTM) fed a few states a step: on a GPU, a copy and a kernel launch
-        # per layer cost more than the arithmetic (Stable-Baselines3 warns of the same).
-        return torch.device('cpu'), "auto: small MLPs run fastest on the CPU; DEVICE=cuda or mps to override"
-    if name == 'cuda' and not torch.cuda.is_available():
-        raise UsageError("DEVICE=cuda: no CUDA device here; use DEVICE=auto or DEVICE=cpu")
-    if name == 'mps' and not torch.backends.mps.is_available():
-        raise UsageError("DEVICE=mps: no Apple MPS device here; use DEVICE=auto or DEVICE=cpu")
-    return torch.device(name), "DEVICE=" + name
+class ActionRepeat(gym.Wrapper):
+    """ADDED (ACTION_REPEAT, README: How it works): one step of the agent is `repeat` steps of the
+    env with the same action, fewer where the episode ends first; r_t is the sum of their rewards,
+    and info['env_steps'] says how many it took (the article chose an action every env step). The
+    env's time limit and reward count every env step. film: a list that, when given, gets each
+    env step's rendered frame (the video)."""
+
+    def __init__(self, env, repeat):
+        super().__init__(env)
+        self.repeat, self.film = repeat, None
+
+    def step(self, action):
+        total = 0.0
+        for env_steps in range(1, self.repeat + 1):
+            observation, reward, terminated, truncated, info = self.env.step(action)
+            total += reward                       # r_t: the held steps' rewards, summed
+            if self.film is not None:
+                self.film.append(self.env.render())
+            if terminated or truncated:
+                break
+        return observation, total, terminated, truncated, {**info, 'env_steps': env_steps}
+
+
+def make_env(env_id, frames=False, action_repeat=1, **kwargs):
+    """One env (the article: gym.make('MountainCar-v0', render_mode=RENDER_MODE)), each action held
+    for action_repeat env steps. frames=True: it observes its own rendered frames (POLICY='cnn');
+    a Gaussian's actions are clipped to the action space (plumbing/envs.py). kwargs: gym.make's."""
+    return observed(ActionRepeat(gym_make(env_id, frames, **kwargs), action_repeat), frames)
 
 
 def make_training_envs(config):
@@ -843,7 +843,7 @@ def make_training_envs(config):
     replaces the 200-step limit in training only: in 200 steps a random policy almost never
     reaches the flag, so every return is -200. The env checker stays on in evaluations only."""
     limit = config['TRAIN_TIME_LIMIT']
-    return make_envs(config['NUM_ENVS'], config['ENV_ID'], frames=config['POLICY'] == 'cnn',
+    return make_envs(config['NUM_ENVS'], make_env, config['ENV_ID'], frames=config['POLICY'] == 'cnn',
                      action_repeat=config['ACTION_REPEAT'], vector=config['VECTOR_ENV'],
                      max_episode_steps=-1 if limit is None else limit, disable_env_checker=True)
 
@@ -875,7 +875,7 @@ def build_networks(config, env, device):
         # The baseline sees the whole state even with HIDE_VELOCITY: any b(s_t) that does not
         # depend on a_t leaves the gradient unbiased, and it is used in training only, never to act.
         value = ValueNetwork(args['state_dim'], config['HIDDEN_DIM'], *bounds)
-    policy.action_repeat = config['ACTION_REPEAT']
+    policy.action_repeat, policy.env_id = config['ACTION_REPEAT'], config['ENV_ID']
     return policy.to(device), value.to(device)
 
 
@@ -893,27 +893,28 @@ def build_trainer(config, device):
 
 def run(config):
     """Does what the flags ask (config: from parse_flags); returns a summary (for benchmarks)."""
-    for line in flag_origin_lines(config, default_config()):
+    for line in command_line.flag_origin_lines(config, default_config()):
         print(line)
     device, why = choose_device(config['DEVICE'], config['POLICY'])
     print(f"Device: {device} ({why})")
-    check_before_any_work(config, check_flags)
+    preflight.check_before_any_work(config, check_flags, build_networks, make_env)
     tuned = None
     if config['FINETUNE']:
         tuned = Optimizer(config, device).optimize(config['FINETUNE_TRIALS'])
         if not config['TRAIN']:
             print(f"TRAIN=False: tuning only. Train with the tuned values: "
                   f"python main.py LOAD_PARAMS=True PARAMS_PATH={config['PARAMS_PATH']}")
-            return {'config': plain_config(config), 'tuned': tuned}
-    summary = {'config': plain_config(config)}
+            return {'config': command_line.plain_config(config), 'tuned': tuned}
+    summary = {'config': command_line.plain_config(config)}
     if config['TRAIN']:       # no second run may write this run's checkpoint, log or curve
-        with files.held_for_writing(training_files(config)):
+        with files.held_for_writing(preflight.training_files(config)):
             config = choose_hyperparameters(config, tuned)
             policy = train_policy(config, device, summary)
     else:
         policy = load_policy(config['MODEL_PATH']).to(device)
+        print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {policy.env_id}"
+              + (f", not ENV_ID's {config['ENV_ID']})" if config['ENV_ID'] != policy.env_id else ")"))
         config = config.updated({'ENV_ID': policy.env_id}, config['MODEL_PATH'])   # trained on it
-        print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {policy.env_id})")
     evaluate_and_film(policy, config, device, summary)
     return summary
 
@@ -925,9 +926,9 @@ def train_policy(config, device, summary):
         trainer.load_checkpoint(config['MODEL_PATH'])
         print(f"Resuming from {config['MODEL_PATH']}: {trainer.episode:,} episodes, "
               f"{trainer.env_steps:,} steps")
-    print(training_line(config))
+    print(progress.training_line(config))
     started, steps_before = time.perf_counter(), trainer.env_steps
-    with open_training_log(config, trainer.env_steps if config['RESUME'] else None) as log:
+    with training_log.open_training_log(config, trainer.env_steps if config['RESUME'] else None) as log:
         summary['history'] = trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'],
                                            config['MAX_TRAIN_SECONDS'], config['SAVE_MODEL'], log=log)
     summary.update(train_seconds=time.perf_counter() - started, env_steps=trainer.env_steps,
@@ -941,20 +942,22 @@ def train_policy(config, device, summary):
 def evaluate_and_film(policy, config, device, summary):
     """The final evaluation on the test seeds, its verdict, the video, and the summary."""
     # a bar over the episodes' steps on a terminal: 100 episodes of a CNN render 20,000 frames
-    with Progress(gym.spec(config['ENV_ID']).max_episode_steps, 0, quiet=False) as progress:
+    with progress.Progress(gym.spec(config['ENV_ID']).max_episode_steps, 0, quiet=False) as bar:
         result = evaluate_policy(policy, config['ENV_ID'], config['EVAL_EPISODES'],
-                                 config['TEST_SEED'], device, progress=progress)
+                                 config['TEST_SEED'], device, progress=bar)
     summary['evaluation'] = result
     threshold = reward_threshold(config['ENV_ID'])
-    print(verdict_line(result, config, threshold))
+    print(progress.verdict_line(result, config, threshold))
     if config['RENDER_MODE'] == 'human':
-        show_episodes(policy, config['ENV_ID'], 3, config['TEST_SEED'], device)
+        window = make_env(config['ENV_ID'], action_repeat=policy.action_repeat, render_mode='human')
+        progress.show_episodes(policy, window, 3, config['TEST_SEED'], device)
     if config['SAVE_VIDEO']:
         frames = record_video(policy, config['ENV_ID'], config['VIDEO_PATH'], config['TEST_SEED'], device)
         summary['video_frames'] = frames
         print(f"Saved video of one greedy episode ({frames} frames) to {config['VIDEO_PATH']}")
-    print_summary(config, default_config(), summary, [config[f] for f in written_flags(config)],
-                  type(policy).__name__, threshold)
+    written = [config[flag] for flag in preflight.written_flags(config)]
+    progress.print_summary(config, default_config(), summary, written, type(policy).__name__,
+                           threshold)
 
 
 def default_config():
@@ -964,7 +967,7 @@ def default_config():
 
 def check_flags(config):
     """Refuses flag values that would fail later (plumbing/command_line.py), before any work."""
-    check_config(config, Optimizer.SEARCH_SPACE)
+    command_line.check_config(config, Optimizer.SEARCH_SPACE)
 
 
 def parse_flags(argv):
@@ -975,22 +978,23 @@ def parse_flags(argv):
 
 def main(argv=None):
     """`python main.py NAME=value ...` (argv None: sys.argv's, none in a notebook): the status."""
-    argv = script_arguments(globals().get('__file__')) if argv is None else argv
+    argv = command_line.script_arguments(globals().get('__file__')) if argv is None else argv
     if any(a in ('-h', '--help', 'help') for a in argv):
-        print(help_text(__file__, default_config(), VARIANTS))
+        print(command_line.help_text(__file__, default_config(), VARIANTS))
         return 0
     try:
-        run(parse_flags(argv))
+        with progress.sigterm_interrupts():   # SIGTERM (docker stop, timeout) stops it as Ctrl-C does
+            run(parse_flags(argv))
     except (UsageError, TrainingDiverged) as e:     # bad input: 2; a diverged run: 3
         print(f"main.py: error: {e}", file=sys.stderr)
         return 2 if isinstance(e, UsageError) else 3
-    except KeyboardInterrupt:                        # Ctrl-C, after saving the checkpoint
-        return 130
+    except KeyboardInterrupt as e:   # Ctrl-C (130) or SIGTERM (143), after saving the checkpoint
+        return e.exit_status if isinstance(e, Interrupted) else 130
     return 0
 
 
 # %% Run: what `python main.py` does (in a notebook: with the flags as its cells set them)
 if __name__ == "__main__":
     status = main()
-    if ran_as_script(globals().get('__file__')):    # a notebook's kernel goes on running
+    if command_line.ran_as_script(globals().get('__file__')):    # a notebook's kernel goes on running
         sys.exit(status)

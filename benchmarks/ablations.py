@@ -17,11 +17,11 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from time_to_solve import int_list_arg, main, raw_steps_per_second, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
-# The first Optuna study's flags (main.FIRST_STUDY), each action held for 4 steps
-FIRST_STUDY_FLAGS = [f'{name}={value}' for name, (_, value) in main.FIRST_STUDY.items()]
+# The flags the variants share (main.FOUR_ENVS_HOLDING_4), each action held for 4 steps
+VARIANTS_SHARED = [f'{name}={value}' for name, (_, value) in main.FOUR_ENVS_HOLDING_4.items()]
 # The same acting at every step, with a stop at -105 confirmed on 500 episodes
-FIRST_STUDY_EVERY_STEP = [*FIRST_STUDY_FLAGS, 'ACTION_REPEAT=1', 'STOP_RETURN=-105',
-                          'CONFIRM_EPISODES=500']
+VARIANTS_SHARED_EVERY_STEP = [*VARIANTS_SHARED, 'ACTION_REPEAT=1', 'STOP_RETURN=-105',
+                              'CONFIRM_EPISODES=500']
 # Flags set by hand, with no Optuna study, acting at every step
 HAND_SET = ['ACTION_REPEAT=1', 'STOP_RETURN=-105', 'CONFIRM_EPISODES=500', 'NUM_ENVS=32',
             'EPISODES_PER_UPDATE=16', 'UPDATE_STEPS=8192', 'GAMMA=0.995', 'LEARNING_RATE=1e-3',
@@ -58,8 +58,8 @@ VARIANTS = [
     ('a new action at every step (the article)', ['ACTION_REPEAT=1']),
     ('each action held for 2 steps', ['ACTION_REPEAT=2']),
     ('each action held for 4 steps', ['ACTION_REPEAT=4']),
-    ("the first study's flags, each action held for 4 steps", FIRST_STUDY_FLAGS),
-    ("the first study's flags, acting at every step", FIRST_STUDY_EVERY_STEP),
+    ("the variants' shared flags, each action held for 4 steps", VARIANTS_SHARED),
+    ("the variants' shared flags, acting at every step", VARIANTS_SHARED_EVERY_STEP),
     ('flags set by hand, acting at every step', HAND_SET),
     ('the first flags that learned (no bootstrap, guard or averaging)', HAND_SET_BARE),
     ("gymnasium's envs stepped one by one, not the vector env", ['VECTOR_ENV=False']),

@@ -7,7 +7,7 @@ start is the shortest sequence of actions that takes the car to the flag. This f
 breadth-first: every sequence of actions, each held for --repeat env steps (ACTION_REPEAT), one
 decision at a time, keeping one car of those that land in the same small cell of (position,
 velocity) (its own state, not the cell's centre). The first sequence to reach the flag is
-replayed on gymnasium's env (through plumbing/envs.py's ActionRepeat), and the replay's return is the figure.
+replayed on gymnasium's env (through main.py's ActionRepeat), and the replay's return is the figure.
 Merging cars can only lose sequences, so every figure is reached by a real sequence; that none
 better was lost is checked by a finer --cell giving the same figures.
 
@@ -25,7 +25,8 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [HERE, os.path.join(HERE, '..')]
 import main  # noqa: E402
-from plumbing.envs import ActionRepeat, car_step  # noqa: E402
+from main import ActionRepeat  # noqa: E402
+from plumbing.envs import car_step  # noqa: E402
 from time_to_solve import HELDOUT_EPISODES, HELDOUT_SEED  # noqa: E402
 
 ENV_ID = 'MountainCar-v0'

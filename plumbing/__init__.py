@@ -5,17 +5,18 @@ main.py holds the article: its flags, networks, returns, REINFORCE, evaluation, 
 cross it:
 
   command_line    the flags from the command line, the variants, their checks, --help
-  preflight       the checks before any work that need the disk or the screen
-  envs            the environments: the vector env, the ActionRepeat and frame wrappers
+  preflight       the checks before any work that need the disk, the screen or a checkpoint
+  memory          what the flags that size tensors and envs would need, against what is free
+  envs            the environments behind one interface: gymnasium's, with frames; the vector env
   episodes        an episode in progress, recorded as packed arrays; a batch in chunks
   files           atomic writes, path checks, locks, the params file, the video file
   checkpoints     the checkpoint: what it holds, saving, loading, resuming exactly
   training_run    REINFORCE.train's loop besides the algorithm: budgets, schedule, stop rule
   training_log    the training log (a CSV row per update) and the learning curve
-  progress        what a person sees: progress lines and bar, Ctrl-C, the summary, a window
+  progress        what a person sees: progress lines and bar, Ctrl-C and SIGTERM, the summary
   study           the Optuna study's storage, budget of trials, pruner, heartbeat and plots
-  cpu             PyTorch's CPU settings: threads and oneDNN
-  errors          the two errors main() turns into exit statuses, and the NaN check
+  cpu             PyTorch's devices: DEVICE's choice; the CPU's threads and oneDNN
+  errors          the errors main() turns into exit statuses, and the NaN check
 
 Nothing here imports main: what a function needs of main.py (the config, a trainer, the
 policy classes) it takes as an argument.

@@ -81,9 +81,10 @@ def policy_from(saved, path, policy_classes):
     return policy.eval()
 
 
-def load(trainer, path):
+def load(trainer, path, episode_class):
     """Puts the run saved at path back into trainer (RESUME=True), refusing a checkpoint of
-    another policy network or size; the learning rates stay the flags'."""
+    another policy network or size; the learning rates stay the flags'. episode_class: what the
+    batch being collected is made of (main.Episode)."""
     saved = read(path)
     trained = saved.get('policy_class', 'PolicyNetwork')
     if trained != type(trainer.policy_network).__name__:
@@ -110,26 +111,31 @@ def load(trainer, path):
     # later evaluations draw validation seeds after those already used
     trainer.validation_episodes = saved.get('validation_episodes', 0)
     trainer.history = saved.get('history', [])
-    restore_resume_state(trainer, saved.get('resume_state'))
+    restore_resume_state(trainer, saved.get('resume_state'), episode_class)
 
 
 def resume_state(trainer):
-    """Everything else that the rest of a run depends on: every random generator, and each
-    training env where it is, with the episode it is in the middle of (a resumed run finishes
-    those episodes, as the uninterrupted run would). Left out for POLICY='cnn': its episodes in
-    progress are frames, hundreds of MB; a resumed CNN run starts its envs afresh."""
+    """Everything else that the rest of a run depends on: every random generator, each training
+    env where it is, with the episode it is in the middle of (a resumed run finishes those
+    episodes, as the uninterrupted run would), and the finished episodes of the batch being
+    collected (a run stopped by MAX_ENV_STEPS mid-batch updates on them once resumed). Left out
+    for POLICY='cnn': its episodes are frames, hundreds of MB; a resumed CNN run starts its envs
+    and its batch afresh."""
     state = {'python': random.getstate(), 'numpy': numpy_global_state(), 'torch': torch.get_rng_state(),
              'actions': trainer.rng.bit_generator.state}
     if trainer.observations is not None and not trainer.policy_network.frames:
         state['envs'] = [trainer.envs.state(i) for i in range(len(trainer.envs))]
         state['episodes'] = [recorder.state() for recorder in trainer.recorders]
         state['observations'] = torch.from_numpy(trainer.observations.copy())
+        state['pending'] = [{name: torch.from_numpy(np.array(value)) if isinstance(value, np.ndarray)
+                             else value for name, value in vars(episode).items()}
+                            for episode in trainer.pending]
         memory = getattr(trainer.policy_network, 'memory', None)      # an LSTM's (h, c)
         state['memory'] = None if memory is None else list(memory)
     return state
 
 
-def restore_resume_state(trainer, state):
+def restore_resume_state(trainer, state, episode_class):
     if state is None:
         return         # a checkpoint of an older main.py: the run goes on, not exactly
     random.setstate(state['python'])
@@ -145,6 +151,9 @@ def restore_resume_state(trainer, state):
         trainer.recorders.append(trainer.new_recorder())
         trainer.recorders[-1].restore(saved)
     trainer.observations = state['observations'].numpy().copy()
+    trainer.pending = [episode_class(**{name: value.numpy() if torch.is_tensor(value) else value
+                                        for name, value in saved.items()})
+                       for saved in state.get('pending', [])]
     if state['memory'] is not None:
         trainer.policy_network.memory = tuple(m.to(trainer.device) for m in state['memory'])
 

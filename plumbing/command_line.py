@@ -109,11 +109,22 @@ def parse_value(name, text, default):
                          + (" or None" if name in OPTIONAL_FLAGS else "")) from None
 
 
+# What TRAIN=False reads of the flags when it evaluates a checkpoint; the others are training's.
+EVALUATION_FLAGS = ('TRAIN', 'FINETUNE', 'MODEL_PATH', 'ENV_ID', 'POLICY', 'DEVICE', 'EVAL_EPISODES',
+                    'TEST_SEED', 'RENDER_MODE', 'SAVE_VIDEO', 'VIDEO_PATH')
+
+
+def acts(config, name):
+    """Whether flag name does anything in this run (all do, but where a checkpoint is evaluated)."""
+    return config['TRAIN'] or config['FINETUNE'] or name in EVALUATION_FLAGS
+
+
 def changes_by_origin(config, file_flags):
-    """{what set them: ['NAME=value', ...]} for each flag whose value is not main.py's line's."""
+    """{what set them: ['NAME=value', ...]} for each flag that acts in this run and whose value is
+    not main.py's line's."""
     by_origin = {}
     for name, value in config.items():
-        if name in file_flags and value != file_flags[name]:
+        if name in file_flags and value != file_flags[name] and acts(config, name):
             origin = config.origins.get(name, 'the code that called run()')
             by_origin.setdefault(origin, []).append(f"{name}={format_value(value)}")
     return by_origin
@@ -124,7 +135,13 @@ def flag_origin_lines(config, file_flags):
     gives it, grouped by what set it, and the variant values that an edited line overruled."""
     lines = [f"  {origin}: {', '.join(flags)}"
              for origin, flags in changes_by_origin(config, file_flags).items()]
+    idle = [f"{name}={format_value(config[name])}" for name, origin in config.origins.items()
+            if origin == 'the command line' and not acts(config, name)]
+    if idle:
+        lines.append(f"  not read when TRAIN=False evaluates a checkpoint: {', '.join(idle)}")
     for name, (variant, value) in config.overruled.items():
+        if not acts(config, name):
+            continue
         lines.append(f"  main.py's own line, over {variant}: {name}={format_value(config[name])} "
                      f"(the variant's: {format_value(value)})")
     return ["Flags not as main.py's lines set them:", *lines] if lines else []

@@ -1,9 +1,10 @@
-"""The environments: gymnasium's envs with the wrappers a run needs, and MountainCar-v0's cars
-as numpy arrays (the vector env), both behind one interface.
+"""The environments behind one interface: gymnasium's envs (GymnasiumEnvs, with the frames that
+POLICY='cnn' sees), and MountainCar-v0's cars as numpy arrays (the vector env).
 
-make_envs(n, ...) gives either a MountainCarVector or a GymnasiumEnvs; both have
-reset(seeds), step(actions, which=None) -> observations, rewards, terminated, truncated, env
-steps, reset_one(i), state(i) / restore(i, saved) for checkpoints, and close().
+make_envs(n, make_env, ...) gives either a MountainCarVector or a GymnasiumEnvs of main.py's
+make_env; both have reset(seeds), step(actions, which=None) -> observations, rewards,
+terminated, truncated, env steps, reset_one(i), state(i) / restore(i, saved) for checkpoints,
+and close().
 """
 import os
 
@@ -15,54 +16,26 @@ import torch
 FRAME_STACK = 2
 
 
-def make_env(env_id, frames=False, action_repeat=1, **kwargs):
-    """gym.make, each action held for action_repeat steps (ActionRepeat), and for continuous
-    actions a wrapper that clips them to the action space: a Gaussian's sample can fall outside
-    it, and MountainCarContinuous charges its energy penalty on the action as given.
-    frames=True: the observations are the env's rendered frames (POLICY='cnn'), see
-    FrameObservation. kwargs go to gym.make: max_episode_steps (-1: no time limit), render_mode."""
+def gym_make(env_id, frames=False, **kwargs):
+    """gym.make(env_id, **kwargs), with render_mode='rgb_array' for frames=True; rgb_array frames
+    need no window, so SDL's dummy driver stops pygame looking for a display."""
     if frames:
         kwargs['render_mode'] = 'rgb_array'
     if kwargs.get('render_mode') == 'rgb_array':
-        # rgb_array frames need no window: SDL's dummy driver stops pygame looking for a display
         os.environ.setdefault('SDL_VIDEODRIVER', 'dummy')
-    env = ActionRepeat(gym.make(env_id, **kwargs), action_repeat)
+    return gym.make(env_id, **kwargs)
+
+
+def observed(env, frames=False):
+    """env as a policy sees it: frames=True, its last FRAME_STACK rendered frames, gray and small
+    (FrameObservation); for continuous actions, each action clipped to the action space (a
+    Gaussian's sample can fall outside it, and MountainCarContinuous charges its energy penalty
+    on the action as given)."""
     if frames:
         return gym.wrappers.FrameStackObservation(FrameObservation(env), FRAME_STACK)
     if isinstance(env.action_space, gym.spaces.Box):
-        env = gym.wrappers.ClipAction(env)
+        return gym.wrappers.ClipAction(env)
     return env
-
-
-class ActionRepeat(gym.Wrapper):
-    """One step of the agent is `repeat` steps of the env with the same action (fewer if the
-    episode ends first), their rewards summed; info['env_steps'] says how many it took.
-
-    This is ACTION_REPEAT (the article chose a new action every step). MountainCar's car moves
-    little in a step and good policies push the same way for dozens of steps, so holding each
-    action for 8 loses little (benchmarks/fixed_policies.py) and turns an episode of ~105 steps
-    into ~14 actions: an eighth of the forward passes and of the rows an update learns from,
-    and a return whose credit reaches back over an eighth of the steps. It is frame skipping,
-    as DQN's Atari agents acted on every 4th frame. The env itself is untouched: its time limit
-    and reward count every env step, so a return is still the sum of the env's rewards.
-    film: a list that, when given, gets each env step's rendered frame (a video shows them all).
-    """
-
-    def __init__(self, env, repeat):
-        super().__init__(env)
-        self.repeat = repeat
-        self.film = None
-
-    def step(self, action):
-        total = 0.0
-        for steps in range(1, self.repeat + 1):
-            observation, reward, terminated, truncated, info = self.env.step(action)
-            total += reward
-            if self.film is not None:
-                self.film.append(self.env.render())
-            if terminated or truncated:
-                break
-        return observation, total, terminated, truncated, {**info, 'env_steps': steps}
 
 
 class FrameObservation(gym.ObservationWrapper):
@@ -86,10 +59,10 @@ class FrameObservation(gym.ObservationWrapper):
         return 255 - (blocks // b ** 2).astype(np.uint8)
 
 
-def make_envs(n, env_id, frames=False, action_repeat=1, vector=False, **kwargs):
-    """n envs of env_id behind one interface (reset, step, reset_one): a MountainCarVector where
-    vector=True and it can stand in for env_id, else n gymnasium envs (GymnasiumEnvs).
-    kwargs go to gym.make: max_episode_steps (-1: no time limit), render_mode, ..."""
+def make_envs(n, make_env, env_id, frames=False, action_repeat=1, vector=False, **kwargs):
+    """n envs of env_id behind one interface: with vector=True, MountainCar-v0's cars as numpy
+    arrays (MountainCarVector: gymnasium's physics, and the action hold of main.py's
+    ActionRepeat, for all cars at once); else n gymnasium envs of make_env (main.py's)."""
     if vector and env_id == MountainCarVector.ENV_ID and not frames and not kwargs.get('render_mode'):
         return MountainCarVector(n, kwargs.get('max_episode_steps'), action_repeat)
     return GymnasiumEnvs([make_env(env_id, frames, action_repeat, **kwargs) for _ in range(n)])
@@ -147,7 +120,8 @@ class MountainCarVector:
     """VECTOR_ENV: MountainCar-v0's cars as numpy arrays, all stepped by one array operation:
     gymnasium's own physics (MountainCarEnv.step, its constants read from it), the floats added
     in its order so that every car lands on the bits gymnasium's env gives, with its time limit,
-    ActionRepeat's held actions and each car's own generator for its starts, seeded as gymnasium
+    main.py's ActionRepeat (each action held for action_repeat env steps: the loop in step) and
+    each car's own generator for its starts, seeded as gymnasium
     seeds it (tests/test_envs.py checks all of it against gymnasium's envs). A run is the same to
     the last bit either way, and its collection takes a third of the time: each gymnasium step
     is a few Python calls through its wrappers, and those calls, not the physics, were most of

@@ -1,5 +1,6 @@
-"""Episodes as a run handles them: one in progress, recorded step by step as packed numbers, and
-a batch of finished ones laid end to end, in chunks that bound the memory of an update."""
+"""Episodes as a run handles them: one in progress, recorded step by step as packed numbers; a
+batch of finished ones laid end to end, in chunks that bound the memory of an update; and the
+mask of MAX_LAG, over the steps that too old a policy sampled."""
 import array
 
 import numpy as np
@@ -24,6 +25,14 @@ def chunks(lengths, device):
         size = sum(group)
         yield torch.arange(start, start + size, device=device), group, size / n
         start += size
+
+
+def recent_steps(episodes, updates, max_lag):
+    """MAX_LAG: 1 for each step sampled by a policy at most max_lag updates older than this one,
+    0 for older ones, which then add nothing to the gradient: REINFORCE assumes that pi itself
+    chose every a_t, but a long episode goes on through many updates."""
+    lag = updates - torch.from_numpy(np.concatenate([e.sampled_by for e in episodes]))
+    return (lag <= max_lag).float()
 
 
 class EpisodeRecorder:

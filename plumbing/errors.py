@@ -1,4 +1,6 @@
-"""The two errors that main() turns into an exit status and a one-line message."""
+"""The errors that main() turns into an exit status and a one-line message, and the NaN check."""
+import signal
+
 import numpy as np
 import torch
 
@@ -10,6 +12,30 @@ class UsageError(Exception):
 class TrainingDiverged(Exception):
     """A loss or a weight became NaN or inf: main() prints it on one line and exits with status 3;
     an Optuna trial that raises it is marked FAIL and the study goes on."""
+
+
+# The signals that stop a run as Ctrl-C does: Ctrl-C itself, and SIGTERM (docker stop, systemd,
+# a batch scheduler, `timeout`).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) or SIGTERM (what `docker stop`, systemd, a batch scheduler and `timeout`
+    send) stopped the run, after it saved what it had: main() exits with 128 + the signal's
+    number, 130 for Ctrl-C and 143 for SIGTERM, as a shell reports a process the signal ended.
+    A KeyboardInterrupt, so that whatever Ctrl-C stops (an Optuna trial) stops the same way."""
+
+    def __init__(self, signum):
+        super().__init__(signal_name(signum))
+        self.signum = signum
+
+    @property
+    def exit_status(self):
+        return 128 + self.signum
+
+
+def signal_name(signum):
+    return 'Ctrl-C' if signum == signal.SIGINT else signal.Signals(signum).name
 
 
 def check_finite(what, value, env_steps):

@@ -11,15 +11,11 @@ import shutil
 import signal
 import threading
 
+import filelock
 import numpy as np
 
 from plumbing.command_line import OPTIONAL_FLAGS
-from plumbing.errors import UsageError
-
-try:
-    import fcntl
-except ImportError:      # Windows
-    fcntl = None
+from plumbing.errors import STOP_SIGNALS, UsageError
 
 # The flags that name a file (STORAGE too, where it is a journal file's path).
 PATH_FLAGS = ('MODEL_PATH', 'PARAMS_PATH', 'VIDEO_PATH', 'LOG_PATH', 'CURVE_PATH', 'STORAGE')
@@ -30,13 +26,14 @@ PATH_FLAGS = ('MODEL_PATH', 'PARAMS_PATH', 'VIDEO_PATH', 'LOG_PATH', 'CURVE_PATH
 def atomic_write(path, write, by_name=False):
     """Writes path through a temporary file in the same folder, then renames it into place:
     a failed write never leaves a half-written file, nor harms the old one. Ctrl-C waits until
-    the file is in place (torch.save interrupted midway fails with an error of its own).
+    the file is in place, and so does SIGTERM (torch.save interrupted midway fails with an
+    error of its own).
     write(f) gets the open temporary file, or with by_name=True its path."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     root, ext = os.path.splitext(os.path.basename(path))
     tmp_path = os.path.join(folder, f".{root}.tmp{os.getpid()}{ext}")
-    with ctrl_c_held_back():
+    with stop_signals_held_back():
         try:
             if by_name:
                 write(tmp_path)
@@ -50,19 +47,21 @@ def atomic_write(path, write, by_name=False):
 
 
 @contextlib.contextmanager
-def ctrl_c_held_back():
-    """Holds a Ctrl-C (SIGINT) back until the block is done, then delivers it."""
+def stop_signals_held_back():
+    """Holds a Ctrl-C (SIGINT) or a SIGTERM back until the block is done, then delivers it."""
     if threading.current_thread() is not threading.main_thread():
         yield            # signals reach the main thread only
         return
     received = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
+    previous = {signum: signal.signal(signum, lambda signum, frame: received.append(signum))
+                for signum in STOP_SIGNALS}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
-        if received:
-            signal.raise_signal(signal.SIGINT)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        for signum in received:
+            signal.raise_signal(signum)
 
 
 def remove_stale_temporaries(path):
@@ -115,12 +114,12 @@ def check_writable(flag, path):
 
 @contextlib.contextmanager
 def held_for_writing(paths):
-    """Holds each of paths ({flag: path}) for this process while the block runs: an OS lock on a
-    file beside it (.NAME.lock, holding this process's id, removed at the end). A second run that
-    would write one of them is refused before it does anything, with the holder's process id;
-    reading the files is never blocked. The OS drops a lock when its process ends, however it
-    ends, so a killed run leaves at most a lock file that nobody holds, which refuses no one.
-    (Without fcntl, on Windows, nothing is held.)"""
+    """Holds each of paths ({flag: path}) for this process while the block runs: an OS lock
+    (filelock's, on every platform) on a file beside it, .NAME.lock, and this process's id in
+    .NAME.holder. A second run that would write one of them is refused before it does anything,
+    with the holder's process id; reading the files is never blocked. The OS drops a lock when
+    its process ends, however it ends, so a killed run leaves at most a lock file that nobody
+    holds, which refuses no one."""
     with contextlib.ExitStack() as held:
         for flag, path in paths.items():
             held.enter_context(lock_beside(flag, path))
@@ -129,40 +128,38 @@ def held_for_writing(paths):
 
 @contextlib.contextmanager
 def lock_beside(flag, path):
-    if fcntl is None:
-        yield
-        return
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     lock_path = os.path.join(folder, f".{os.path.basename(path)}.lock")
-    while True:
-        lock = open(lock_path, 'a+')
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            lock.seek(0)
-            holder = lock.read().strip() or 'unknown'
-            lock.close()
-            raise UsageError(f"{flag}={path}: another run (process {holder}) is writing it; wait "
-                             f"for it to end, or give this run another {flag}") from None
-        if is_the_file_at(lock, lock_path):
-            break
-        lock.close()      # its holder removed it as we opened it: take the one there now
+    holder_path = os.path.join(folder, f".{os.path.basename(path)}.holder")
+    lock = filelock.FileLock(lock_path, timeout=0)
     try:
-        lock.truncate(0)
-        lock.write(str(os.getpid()))
-        lock.flush()
+        lock.acquire()
+    except filelock.Timeout:
+        raise UsageError(f"{flag}={path}: another run (process {holder_of(holder_path)}) is writing "
+                         f"it; wait for it to end, or give this run another {flag}") from None
+    try:
+        # the id in a file of its own: on Windows, the locked file cannot be read by another process
+        with open(holder_path, 'w') as f:
+            f.write(str(os.getpid()))
         yield
     finally:
-        os.remove(lock_path)   # while still held, so that no other run holds this file
-        lock.close()           # drops the lock
+        with contextlib.suppress(OSError):
+            os.remove(holder_path)
+        # Removed while still held (filelock's acquire sees a removed file and does not take it),
+        # so that no other run holds this path meanwhile; on Windows, filelock's release removes it.
+        with contextlib.suppress(OSError):
+            os.remove(lock_path)
+        lock.release()
 
 
-def is_the_file_at(f, path):
+def holder_of(holder_path):
+    """The process id that the run holding a lock wrote beside it ('unknown' if it has not yet)."""
     try:
-        return os.path.samestat(os.fstat(f.fileno()), os.stat(path))
-    except FileNotFoundError:
-        return False
+        with open(holder_path) as f:
+            return f.read().strip() or 'unknown'
+    except OSError:
+        return 'unknown'
 
 
 # --- the params file -------------------------------------------------------------------------

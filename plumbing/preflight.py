@@ -7,28 +7,51 @@ from plumbing import checkpoints
 from plumbing.errors import UsageError
 from plumbing.files import (PATH_FLAGS, check_path, check_writable, load_params,
                             remove_stale_temporaries)
+from plumbing.memory import check_memory
 
 
-def check_before_any_work(config, check_config):
+def check_before_any_work(config, check_config, build_networks, make_env):
     """Refuses, before any work, what check_config cannot see: a missing display, a path flag
-    that names a folder, files this run will read that are not what they should be, and files it
-    will write that cannot be. Removes the temporary files of killed writes."""
+    that names a folder, files this run will read that are not what they should be (a checkpoint
+    to evaluate on another env than its own), flags that need more memory than is free, and
+    files it will write that cannot be. Removes the temporary files of killed writes.
+    build_networks(config, env, device) and make_env(env_id, ...): main.py's, for the memory
+    check."""
     if config['RENDER_MODE'] == 'human' and not has_display():
         raise UsageError("RENDER_MODE=human: no display here (no DISPLAY or WAYLAND_DISPLAY, or "
                          "SDL_VIDEODRIVER=dummy); use RENDER_MODE=None and watch the video at VIDEO_PATH")
     for flag in PATH_FLAGS:
         if config[flag] is not None and (flag != 'STORAGE' or config[flag].endswith('.log')):
             check_path(flag, config[flag])
+    evaluated_class = None        # the policy class of the checkpoint that TRAIN=False evaluates
     if (not config['TRAIN'] and not config['FINETUNE']) or config['RESUME']:
         saved = checkpoints.read(config['MODEL_PATH'])
         if config['RENDER_MODE'] == 'human' and saved.get('policy_class') == 'CNNPolicyNetwork':
             raise UsageError("RENDER_MODE=human: a CNNPolicyNetwork renders its frames off-screen; "
                              "watch the video at VIDEO_PATH")
+        if not config['TRAIN']:
+            check_trained_as_told(config, saved)
+            evaluated_class = saved.get('policy_class', 'PolicyNetwork')
     if config['LOAD_PARAMS'] and not config['FINETUNE']:
         load_params(config['PARAMS_PATH'], config, check_config)
+    if config['TRAIN'] or not config['FINETUNE']:
+        check_memory(config, build_networks, make_env, evaluated_class)
     for flag in written_flags(config):
         check_writable(flag, config[flag])
         remove_stale_temporaries(config[flag])
+
+
+def check_trained_as_told(config, saved):
+    """A checkpoint is evaluated on the env it was trained on, with its own network: an ENV_ID or
+    POLICY on the command line that says otherwise is refused (main.py's own lines are not
+    asked: run() says which env it evaluates on)."""
+    trained = {'ENV_ID': saved['config'].get('ENV_ID', 'MountainCar-v0'),
+               'POLICY': saved['config'].get('POLICY', 'mlp')}
+    for flag, value in trained.items():
+        if config.origins.get(flag) == 'the command line' and config[flag] != value:
+            raise UsageError(f"{flag}={config[flag]}: MODEL_PATH={config['MODEL_PATH']} was trained "
+                             f"with {flag}={value}, and is evaluated on what it was trained on; "
+                             f"leave {flag} out, or train a policy with {flag}={config[flag]}")
 
 
 def written_flags(config):

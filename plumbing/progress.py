@@ -1,5 +1,5 @@
 """What a person sees: a line per evaluation and, on a terminal, a live bar under the lines;
-Ctrl-C, which stops a run between two updates; and the summary at the end of a run."""
+Ctrl-C and SIGTERM, which stop a run between two updates; and the summary at the end of a run."""
 import contextlib
 import signal
 import sys
@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from plumbing.command_line import changes_by_origin
-from plumbing.envs import make_env
+from plumbing.errors import STOP_SIGNALS, Interrupted, signal_name
 
 
 class Progress:
@@ -74,25 +74,45 @@ def progress_line(record, episodes, steps_per_second, stats):
 
 
 @contextlib.contextmanager
-def ctrl_c_deferred(progress):
-    """A first Ctrl-C (SIGINT) only sets a flag, which the training loop reads between two
+def stop_signals_deferred(progress):
+    """A first Ctrl-C or SIGTERM only records itself, and the training loop reads it between two
     updates (it saves the checkpoint there and stops); a second one stops at once, and
-    MODEL_PATH keeps the last checkpoint. Yields the flag, a list that is empty until then."""
+    MODEL_PATH keeps the last checkpoint. Yields the record: a list, empty until a signal."""
     if threading.current_thread() is not threading.main_thread():
         yield []         # signals reach the main thread only
         return
-    pressed = []
+    received = []
 
     def handler(signum, frame):
-        if pressed:
-            raise KeyboardInterrupt
-        pressed.append(signum)
-        progress.print("Ctrl-C: stopping after this update (Ctrl-C again: at once, without saving)")
-    previous = signal.signal(signal.SIGINT, handler)
+        if received:
+            raise Interrupted(signum)
+        received.append(signum)
+        name = signal_name(signum)
+        progress.print(f"{name}: stopping after this update ({name} again: at once, without saving)")
+    previous = {signum: signal.signal(signum, handler) for signum in STOP_SIGNALS}
     try:
-        yield pressed
+        yield received
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+@contextlib.contextmanager
+def sigterm_interrupts():
+    """Outside the training loop, SIGTERM stops the process as Ctrl-C does (left to the OS, it
+    ends the process on the spot, without a word): it raises Interrupted, so that what is running
+    ends as it ends on Ctrl-C (a write is finished first, an Optuna trial is marked failed)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Interrupted(signum)
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def training_line(config):
@@ -115,22 +135,30 @@ def verdict_line(result, config, threshold):
             f"{verdict(result, threshold)} the {config['ENV_ID']} threshold of {threshold:g}")
 
 
-@torch.inference_mode()
-def show_episodes(policy_network, env_id, n_episodes, first_seed, device='cpu'):
-    """RENDER_MODE='human': greedy episodes in a window."""
-    env = make_env(env_id, action_repeat=policy_network.action_repeat, render_mode='human')
+def show_episodes(policy_network, env, n_episodes, first_seed, device='cpu'):
+    """RENDER_MODE='human': greedy episodes in a window, on env (made with render_mode='human')."""
     for k in range(n_episodes):
-        observation, _ = env.reset(seed=first_seed + k)
-        policy_network.start(1)
-        done, total = False, 0.0
-        while not done:
-            state = torch.as_tensor(observation[None], dtype=torch.float32, device=device)
-            action = policy_network.greedy(state).cpu().numpy()[0]
-            observation, reward, terminated, truncated, _ = env.step(action)
-            total += reward
-            done = terminated or truncated
+        total = play_greedy(policy_network, env, first_seed + k, device)
         print(f"Shown episode {k}: return {total:.0f}")
     env.close()
+
+
+@torch.inference_mode()
+def play_greedy(policy_network, env, seed, device='cpu', film=None):
+    """One greedy episode of env from the start of seed; its return. film: a list that gets the
+    first frame (what follows, the env's ActionRepeat films)."""
+    observation, _ = env.reset(seed=seed)
+    policy_network.start(1)
+    if film is not None:
+        film.append(env.render())
+    done, total = False, 0.0
+    while not done:
+        state = torch.as_tensor(observation[None], dtype=torch.float32, device=device)
+        action = policy_network.greedy(state).cpu().numpy()[0]
+        observation, reward, terminated, truncated, _ = env.step(action)
+        total += reward
+        done = terminated or truncated
+    return total
 
 
 def print_summary(config, file_flags, summary, files, policy_name, threshold):

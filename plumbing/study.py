@@ -128,14 +128,20 @@ def run_until_full(study, objective, n_trials, config):
           + (f"; trials {running} are still running in other workers" if running else ""))
 
 
-def report_to_pruner(trial, step, value):
-    """trial.report(value, step), and the trial's heartbeat (see rerun_lost_trials). A trial's
-    last evaluation can share its step with the one before it (steps are rounded down to
-    EVAL_INTERVAL): Optuna keeps the first value and warns of the second, as it should here."""
+def report_evaluation(trial, seed_index, record, config):
+    """Hands a trial's evaluation (record) to the pruner, which stops the trial if it is behind,
+    and beats the trial's heartbeat (see rerun_lost_trials). Its step is the env steps after the
+    trial's earlier seeds' FINETUNE_STEPS, rounded down to EVAL_INTERVAL so that trials of all
+    batch sizes compare at one step. A trial's last evaluation can share its step with the one
+    before it: Optuna keeps the first value and warns of the second, as it should here."""
+    interval = config['EVAL_INTERVAL']
+    step = seed_index * config['FINETUNE_STEPS'] + record['env_steps'] // interval * interval
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
-        trial.report(value, step)
+        trial.report(record['mean'], step)
     trial.set_user_attr('heartbeat', time.time())
+    if trial.should_prune():
+        raise optuna.TrialPruned(f"pruned at step {step:,}")
 
 
 def best_completed_trial(study, config):

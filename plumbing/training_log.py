@@ -11,10 +11,11 @@ import numpy as np
 from plumbing.files import atomic_write
 from plumbing.progress import episode_means
 
-# The best mean return there is over MountainCar-v0's starts acting at every step, about -97.7
-# (benchmarks/optimum.py --repeat 1 searches it out; main.py does not): a curve's ceiling, which an
-# evaluation of 100 starts can pass when its starts are easy ones. None where we know of none.
-BEST_GREEDY_RETURN = {'MountainCar-v0': -97.7}
+# The best mean return there is on MountainCar-v0's 1,000 held-out starts for a policy that holds
+# each action for 8 env steps, the default ACTION_REPEAT (benchmarks/optimum.py searches it out;
+# main.py does not): a curve's ceiling, which an evaluation of 100 starts can pass when its starts
+# are easy ones. Keyed by (ENV_ID, ACTION_REPEAT); no line where it was not measured.
+BEST_GREEDY_RETURN = {('MountainCar-v0', 8): -98.6}
 
 
 def explained_variance(returns, baseline, has_baseline=True):
@@ -30,7 +31,8 @@ def open_training_log(config, resume_at_step=None):
     it stopped at), or none (LOG_PATH=None)."""
     if config['LOG_PATH'] is None:
         return contextlib.nullcontext(None)
-    return TrainingLog(config['LOG_PATH'], config['CURVE_PATH'], config['ENV_ID'], resume_at_step)
+    return TrainingLog(config['LOG_PATH'], config['CURVE_PATH'], config['ENV_ID'],
+                       config['ACTION_REPEAT'], resume_at_step)
 
 
 class TrainingLog:
@@ -42,8 +44,9 @@ class TrainingLog:
                'eval_mean', 'eval_std', 'eval_success', 'eval_complete')
     CURVE_SECONDS = 30.0      # a drawing takes ~0.4 s (the first ~1.3 s): at most one every 30 s
 
-    def __init__(self, path, curve_path, env_id, resume_at_step=None):
+    def __init__(self, path, curve_path, env_id, action_repeat=1, resume_at_step=None):
         self.path, self.curve_path, self.env_id = path, curve_path, env_id
+        self.action_repeat = action_repeat
         self.rows = read_training_log(path, resume_at_step) if resume_at_step is not None else []
         self.seconds_before = self.rows[-1]['seconds'] if self.rows else 0.0
         atomic_write(path, lambda f: f.write(csv_text(self.COLUMNS, self.rows).encode()))
@@ -72,7 +75,7 @@ class TrainingLog:
     def save(self, force=False):
         self.file.flush()
         if self.curve_path and (force or time.perf_counter() - self.drawn_at >= self.CURVE_SECONDS):
-            draw_learning_curve(self.rows, self.curve_path, self.env_id)
+            draw_learning_curve(self.rows, self.curve_path, self.env_id, self.action_repeat)
             self.drawn_at = time.perf_counter()
 
     def close(self):
@@ -117,7 +120,7 @@ def read_training_log(path, up_to_step):
     return kept
 
 
-def draw_learning_curve(rows, path, env_id):
+def draw_learning_curve(rows, path, env_id, action_repeat):
     """The greedy evaluations, and the training episodes' return and length, against env steps."""
     import matplotlib                 # imported here: only a run that draws needs it
     matplotlib.use('Agg')             # no display
@@ -138,10 +141,10 @@ def draw_learning_curve(rows, path, env_id):
     threshold = gym.spec(env_id).reward_threshold
     if threshold is not None:
         top.axhline(threshold, color='C2', linestyle='--', label=f"the env's threshold ({threshold:g})")
-    best = BEST_GREEDY_RETURN.get(env_id)
+    best = BEST_GREEDY_RETURN.get((env_id, action_repeat))
     if best is not None:
-        top.axhline(best, color='C3', linestyle=':',
-                    label=f"best mean over all starts (about {best:g})")
+        top.axhline(best, color='C3', linestyle=':', label=f"the best there is, each action held "
+                    f"for {action_repeat} env steps ({best:g} held out)")
     top.set_ylabel('greedy return')
     top.set_title(f'REINFORCE on {env_id}')
     top.legend(loc='upper left', fontsize=8)     # the corner a rising curve leaves empty

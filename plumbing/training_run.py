@@ -1,12 +1,13 @@
-"""What REINFORCE.train's loop does besides collecting, updating and evaluating: the budgets, the
-evaluation schedule, the history of evaluations, the stop rule's confirmation on fresh seeds, a
-checkpoint at every evaluation, the training log's rows, the progress lines and bar, and Ctrl-C.
+"""What REINFORCE.train's loop does besides collecting, updating, evaluating and its stop rule:
+the budgets, the evaluation schedule, the history of evaluations, a checkpoint at every
+evaluation, the training log's rows, the progress lines and bar, and Ctrl-C or SIGTERM.
 """
 import contextlib
 import time
 
 from plumbing.envs import reward_threshold
-from plumbing.progress import Progress, ctrl_c_deferred, progress_line
+from plumbing.errors import Interrupted, signal_name
+from plumbing.progress import Progress, progress_line, stop_signals_deferred
 
 
 class TrainingRun:
@@ -17,19 +18,21 @@ class TrainingRun:
                 run.stop_if_interrupted()
                 ... collect, update ...
                 result = trainer.validate(pass_mark=run.pass_mark) if run.evaluation_due() else None
-                run.after_update(episodes, stats, result)
+                ... confirmation, solved: the stop rule ...
+                run.after_update(episodes, stats, result, confirmation, solved)
 
-    budgets: (most episodes, most env steps, most seconds); save_model: checkpoint to MODEL_PATH
-    at every evaluation; log: a TrainingLog, or None; on_evaluation(record): called after each
-    evaluation (an Optuna trial reports to its pruner there)."""
+    over: solved, or a budget spent. pass_mark: where an evaluation may give up (EVAL_GIVE_UP),
+    the lower of STOP_RETURN and the env's threshold, so that the log still shows when the
+    threshold was first reached. budgets: (most episodes, most env steps, most seconds);
+    save_model: checkpoint to MODEL_PATH at every evaluation; log: a TrainingLog, or None;
+    on_evaluation(record): called after each evaluation (an Optuna trial reports to its pruner
+    there)."""
 
     def __init__(self, trainer, budgets, save_model, quiet, log, on_evaluation):
         config = trainer.config
         self.trainer, self.save_model, self.log, self.on_evaluation = trainer, save_model, log, on_evaluation
         self.max_episodes, self.max_env_steps, self.max_seconds = budgets
         self.threshold = reward_threshold(config['ENV_ID'])
-        # An evaluation may give up below the lower of the two marks, so that the log still
-        # shows when the env's threshold was first reached.
         stop = config['STOP_RETURN']
         self.pass_mark = self.threshold if stop is None else min(self.threshold, stop)
         self.next_evaluation = self.next_evaluation_step()
@@ -39,13 +42,13 @@ class TrainingRun:
         self.recent = []              # episodes finished since the last printed line
         self.stats = {'entropy': float('nan'), 'lag': float('nan')}   # of the last update
         self.last_line = (self.started, trainer.env_steps)
-        self.pressed = []             # a Ctrl-C, once there has been one
+        self.signals = []             # a Ctrl-C or SIGTERM, once there has been one
         self.over = False
         self.exits = contextlib.ExitStack()
 
     def __enter__(self):
         self.exits.enter_context(self.bar)
-        self.pressed = self.exits.enter_context(ctrl_c_deferred(self.bar))
+        self.signals = self.exits.enter_context(stop_signals_deferred(self.bar))
         return self
 
     def __exit__(self, *exc):
@@ -55,16 +58,18 @@ class TrainingRun:
         self.bar.print(line)
 
     def stop_if_interrupted(self):
-        """After a first Ctrl-C: saves the checkpoint and raises KeyboardInterrupt. Between two
-        updates, the checkpoint is the whole state of the run, and RESUME=True goes on as if
+        """After a first Ctrl-C or SIGTERM: saves the checkpoint and raises Interrupted. Between
+        two updates, the checkpoint is the whole state of the run, and RESUME=True goes on as if
         nothing had happened."""
-        if not self.pressed:
+        if not self.signals:
             return
+        signum = self.signals[0]
         if self.save_model:
             path = self.trainer.config['MODEL_PATH']
             self.trainer.save_checkpoint(path)
-            self.print(f"Interrupted: saved the checkpoint to {path}")
-        raise KeyboardInterrupt
+            self.print(f"Interrupted by {signal_name(signum)} at {self.trainer.env_steps:,} env "
+                       f"steps. Saved model to {path} (RESUME=True goes on from there)")
+        raise Interrupted(signum)
 
     def evaluation_due(self):
         """Whether to evaluate after the update just made: at the first update after every
@@ -81,9 +86,10 @@ class TrainingRun:
         interval = self.trainer.config['EVAL_INTERVAL']
         return (self.trainer.env_steps // interval + 1) * interval
 
-    def after_update(self, episodes, stats, result):
+    def after_update(self, episodes, stats, result, confirmation=None, solved=False):
         """The update's row in the log and the bar; after an evaluation (result), its record, its
-        line, the stop rule, and the checkpoint. stats: update_policy's, None where no update."""
+        line and the confirmation's, and the checkpoint. stats: update_policy's, None where no
+        update; confirmation: the stop rule's evaluation on fresh seeds, if there was one."""
         self.recent += episodes
         if stats is not None:
             self.stats = stats
@@ -92,9 +98,9 @@ class TrainingRun:
         self.bar.update(self.trainer.env_steps, **({} if result is None else {
             'eval': f"{result['mean']:.1f}", 'success': f"{result['success']:.0%}"}))
         if result is not None:
-            self.after_evaluation(result)
+            self.after_evaluation(result, confirmation, solved)
 
-    def after_evaluation(self, result):
+    def after_evaluation(self, result, confirmation, solved):
         trainer = self.trainer
         self.next_evaluation = self.next_evaluation_step()
         record = {'episode': trainer.episode, 'env_steps': trainer.env_steps,
@@ -103,15 +109,16 @@ class TrainingRun:
         if self.on_evaluation is not None:
             self.on_evaluation(record)
         self.print_evaluation(record)
-        stopping = self.confirm_stop_return(result)
+        if confirmation is not None:
+            self.print_confirmation(result, confirmation, solved)
         if self.save_model:   # after the confirmation, so that it knows the seeds that one used
             trainer.save_checkpoint(trainer.config['MODEL_PATH'])
         if self.log is not None:
             self.log.save()
-        if not stopping and self.out_of_budget:
+        if not solved and self.out_of_budget:
             self.print("Stopping: the training budget is spent "
                        "(TRAINING_EPISODES, MAX_ENV_STEPS or MAX_TRAIN_SECONDS)")
-        self.over = stopping or self.out_of_budget
+        self.over = solved or self.out_of_budget
 
     def print_evaluation(self, record):
         """The line of an evaluation, and a note the first time it reaches the env's threshold."""
@@ -124,19 +131,11 @@ class TrainingRun:
             self.print(f"  first evaluation at or above the env's threshold ({self.threshold:g}) "
                        f"after {record['env_steps']:,} steps, {record['seconds']:.1f} s")
 
-    def confirm_stop_return(self, result):
-        """Whether to stop: an evaluation at STOP_RETURN or above, confirmed by CONFIRM_EPISODES
-        more on fresh validation seeds (and a line that says which)."""
+    def print_confirmation(self, result, confirmation, solved):
+        """The line of the stop rule: an evaluation at STOP_RETURN, and its confirmation."""
         config = self.trainer.config
-        stop = config['STOP_RETURN']
-        if stop is None or result['mean'] < stop:
-            return False
-        # The best of many noisy evaluations overstates the policy: confirm on fresh seeds, on
-        # more of them (100 greedy returns have a standard error of about 1.1; 1,000, about 0.35).
-        confirmation = self.trainer.validate(config['CONFIRM_EPISODES'], pass_mark=stop)
-        verdict = 'Stopping' if confirmation['mean'] >= stop else 'Not confirmed, going on'
         found = (f"{confirmation['mean']:.1f}" if confirmation['complete']
                  else f"below {confirmation['mean']:.1f}, given up")
-        self.print(f"{verdict}: evaluation {result['mean']:.1f} reached STOP_RETURN "
-                   f"({stop:g}); on {config['CONFIRM_EPISODES']} fresh seeds {found}")
-        return confirmation['mean'] >= stop
+        self.print(f"{'Stopping' if solved else 'Not confirmed, going on'}: evaluation "
+                   f"{result['mean']:.1f} reached STOP_RETURN ({config['STOP_RETURN']:g}); on "
+                   f"{config['CONFIRM_EPISODES']} fresh seeds {found}")

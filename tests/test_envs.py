@@ -9,7 +9,7 @@ from test_runs import PushWithVelocity, interrupted_and_resumed, params_of, tiny
 
 
 def both_kinds(n, repeat, limit):
-    return [main.make_envs(n, 'MountainCar-v0', action_repeat=repeat, vector=vector,
+    return [main.make_envs(n, main.make_env, 'MountainCar-v0', action_repeat=repeat, vector=vector,
                            max_episode_steps=limit) for vector in (True, False)]
 
 

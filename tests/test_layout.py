@@ -19,6 +19,10 @@ TINY_LINES = {'TRAIN_TIME_LIMIT': '300', 'NUM_ENVS': '4', 'TRAINING_EPISODES': '
               'EVAL_INTERVAL': '2000', 'STOP_RETURN': 'None', 'SAVE_VIDEO': 'False'}
 
 
+# What the POLICY=lstm variant sets: NAME -> value
+LSTM = {name: changed for name, (_, changed) in main.VARIANTS[('POLICY', 'lstm')].items()}
+
+
 def edited(source, lines):
     """source with the flags' lines `NAME = value  # comment` set to the given values."""
     for name, value in lines.items():
@@ -46,15 +50,16 @@ def test_an_edit_of_main_py_trains_with_the_edited_values_and_says_so(tmp_path):
     assert result.returncode == 0, result.stderr
     assert 'Training with lr=0.001, ' in result.stdout
     assert ("main.py's own line, over the POLICY=lstm variant: LEARNING_RATE=0.001 "
-            "(the variant's: 0.0006)") in result.stdout
+            f"(the variant's: {LSTM['LEARNING_RATE']:.4g})") in result.stdout
     # the lines nobody edited take the variant's values, and the run says which
-    assert 'the POLICY=lstm variant: GAMMA=0.9964, ' in result.stdout
+    assert f"the POLICY=lstm variant: GAMMA={LSTM['GAMMA']:.4g}, " in result.stdout
     checkpoint = torch.load(tmp_path / 'model' / 'model.pth', weights_only=True)
     assert checkpoint['policy_class'] == 'RNNPolicyNetwork'
     assert checkpoint['config']['LEARNING_RATE'] == 1e-3
     assert [g['lr'] for g in checkpoint['optimizer']['param_groups']] == [1e-3]
-    assert checkpoint['config']['ENTROPY_COEF'] == 0.02 and checkpoint['config']['GAMMA'] == 0.9964
-    assert checkpoint['config']['TRAIN_TIME_LIMIT'] == 300       # edited: not the variant's 10,000
+    assert checkpoint['config']['ENTROPY_COEF'] == LSTM['ENTROPY_COEF'] != main.ENTROPY_COEF
+    assert checkpoint['config']['GAMMA'] == LSTM['GAMMA'] != main.GAMMA
+    assert checkpoint['config']['TRAIN_TIME_LIMIT'] == 300 != LSTM['TRAIN_TIME_LIMIT']   # edited
 
 
 def test_a_variant_chosen_in_the_file_applies_to_the_lines_left_alone(tmp_path):
@@ -63,7 +68,8 @@ def test_a_variant_chosen_in_the_file_applies_to_the_lines_left_alone(tmp_path):
                                "print(c['LEARNING_RATE'], c['EPISODES_PER_UPDATE'], c.origins['LEARNING_RATE'])"],
                         tmp_path)
     assert result.returncode == 0, result.stderr
-    assert result.stdout.split() == ['0.0006', '16', 'the', 'POLICY=lstm', 'variant']
+    assert result.stdout.split() == [str(LSTM['LEARNING_RATE']), str(LSTM['EPISODES_PER_UPDATE']),
+                                     'the', 'POLICY=lstm', 'variant']
 
 
 def test_every_variant_is_written_against_the_values_of_the_lines_above_it():
@@ -79,7 +85,7 @@ def test_the_command_line_wins_over_a_variant_and_the_run_says_where_each_flag_c
     args = [*tiny, 'POLICY=lstm', 'HIDE_VELOCITY=True', 'ENTROPY_COEF=0.01', 'SAVE_VIDEO=False',
             f'MODEL_PATH={tmp_path}/m.pth', 'TRAINING_EPISODES=4']
     config = main.parse_flags(args)
-    assert config['ENTROPY_COEF'] == 0.01 and config['LEARNING_RATE'] == 6e-4
+    assert config['ENTROPY_COEF'] == 0.01 and config['LEARNING_RATE'] == LSTM['LEARNING_RATE']
     result = run_python([os.path.join(ROOT, 'main.py'), *args], tmp_path)
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
@@ -87,7 +93,7 @@ def test_the_command_line_wins_over_a_variant_and_the_run_says_where_each_flag_c
     by_origin = dict(line.strip().split(': ', 1) for line in lines[start + 1:start + 3])
     assert 'ENTROPY_COEF=0.01' in by_origin['the command line']
     assert 'HIDE_VELOCITY=True' in by_origin['the command line']
-    assert 'LEARNING_RATE=0.0006' in by_origin['the POLICY=lstm variant']
+    assert f"LEARNING_RATE={LSTM['LEARNING_RATE']:.4g}" in by_origin['the POLICY=lstm variant']
     assert 'ENTROPY_COEF' not in by_origin['the POLICY=lstm variant']
     # a run with every flag as main.py's lines set it says nothing of the kind
     assert flag_origin_lines(main.parse_flags([]), main.default_config()) == []
@@ -111,8 +117,13 @@ def test_the_cells_run_in_a_notebook_as_python_main_py_does(tmp_path, monkeypatc
     titles = [cell.metadata.get('title', '') for cell in notebook.cells]
     for section in ('4.1', '3.1 / 4.2', '3.1.1', '3.2', '3.3 / 4.3', 'Evaluation', '4.4', '4.5', 'Run'):
         assert any(title.startswith(section) for title in titles), section
-    [flags_cell] = [cell for cell in notebook.cells if cell.metadata.get('title', '').startswith('4.1')]
-    flags_cell.source = edited(flags_cell.source, TINY_LINES)      # as a reader edits the cell
+    # as a reader edits the flags, in the two cells that hold them
+    first, rest = [i for i, title in enumerate(titles) if title.startswith(('4.1', 'The rest of the flags'))]
+    assert rest == first + 1
+    for name, value in TINY_LINES.items():
+        [cell] = [notebook.cells[i] for i in (first, rest)
+                  if re.search(rf"^{name} = ", notebook.cells[i].source, flags=re.M)]
+        cell.source = edited(cell.source, {name: value})
     # the kernel's own arguments, which are not flags
     monkeypatch.setattr(sys, 'argv', ['/usr/lib/python3/ipykernel_launcher.py', '-f', '/tmp/kernel-1.json'])
     os.mkdir(tmp_path / 'notebook')
@@ -172,9 +183,13 @@ def test_main_py_holds_the_article_in_its_order_and_names_no_issue():
     tree = ast.parse(source)
     [trainer] = [n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == 'REINFORCE']
     assert trainer.end_lineno - trainer.lineno + 1 <= 200
-    sections = [line for line in source.splitlines() if line.startswith('# %%')]
-    order = ['4.1', '3.1 / 4.2', '3.1.1', '3.2', '3.3 / 4.3', 'Evaluation', '4.4', '4.5', 'Run']
-    assert [next(s for s in order if line[5:].startswith(s)) for line in sections] == order
+    sections = [line[5:] for line in source.splitlines() if line.startswith('# %%')]
+    order = ['4.1', 'The rest of the flags', '3.1 / 4.2', '3.1.1', '3.2', '3.3 / 4.3', 'Evaluation',
+             '4.4', '4.5', 'Run']
+    assert [next(s for s in order if line.startswith(s)) for line in sections] == order
+    # the first cell holds the flags a reader of the article touches: at most 20
+    first_cell = source.split('# %% 4.1')[1].split('# %%')[0]
+    assert len(re.findall(r"^[A-Z_]+ = ", first_cell, flags=re.M)) <= 20
     for path in [os.path.join(ROOT, 'main.py')] + [os.path.join(ROOT, 'plumbing', n) for n in
                                                     os.listdir(os.path.join(ROOT, 'plumbing'))]:
         if path.endswith('.py'):

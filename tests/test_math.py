@@ -7,6 +7,7 @@ import torch
 
 import main
 from plumbing import episodes as episodes_module
+from plumbing import training_log
 
 
 @pytest.mark.parametrize('gamma', [0.0, 0.5, 0.99, 1.0])
@@ -200,10 +201,10 @@ def test_advantages_subtract_the_baseline_and_normalize(tiny):
 
 def test_explained_variance():
     returns = torch.tensor([-10.0, -20.0, -30.0, -40.0])
-    assert main.explained_variance(returns, returns) == 1.0          # b = G explains everything
-    assert main.explained_variance(returns, torch.full((4,), -25.0)) == pytest.approx(0.0)
-    assert main.explained_variance(returns, -returns) < 0            # worse than the mean
-    assert np.isnan(main.explained_variance(returns, returns, has_baseline=False))
+    assert training_log.explained_variance(returns, returns) == 1.0          # b = G explains everything
+    assert training_log.explained_variance(returns, torch.full((4,), -25.0)) == pytest.approx(0.0)
+    assert training_log.explained_variance(returns, -returns) < 0            # worse than the mean
+    assert np.isnan(training_log.explained_variance(returns, returns, has_baseline=False))
 
 
 def test_policy_takes_raw_observations_and_returns_probabilities():

@@ -242,11 +242,8 @@ def test_cnn_defaults_and_refusals():
         main.parse_flags(['POLICY=cnn', 'HIDE_VELOCITY=True'])
     with pytest.raises(main.UsageError, match='RENDER_MODE=human'):
         main.parse_flags(['POLICY=cnn', 'RENDER_MODE=human'])
-    # the variants keep the flags they were measured with, not the second study's
-    for flags in (['POLICY=lstm'], ['POLICY=cnn'], ['ENV_ID=MountainCarContinuous-v0']):
-        config = main.parse_flags(flags)
-        assert (main.GAMMA, config['GAMMA']) == main.FIRST_STUDY['GAMMA'] and config['GAMMA'] != main.GAMMA
-        assert (main.NUM_ENVS, config['NUM_ENVS']) == main.FIRST_STUDY['NUM_ENVS']
-        assert config['NUM_ENVS'] != main.NUM_ENVS
-    assert main.parse_flags(['POLICY=lstm'])['ACTION_REPEAT'] == 4
-    assert main.parse_flags(['ENV_ID=MountainCarContinuous-v0'])['ACTION_REPEAT'] == 1
+    # each variant runs with every value it lists, not the MLP's
+    for (flag, value), changes in main.VARIANTS.items():
+        config = main.parse_flags([f'{flag}={value}'])
+        for name, (_, changed) in changes.items():
+            assert config[name] == changed != main.default_config()[name], (flag, name)

@@ -255,25 +255,58 @@ def test_stop_return_is_confirmed_on_fresh_seeds(tiny):
     assert len(seeds) > 1 and len(set(seeds)) == len(seeds)
 
 
-def test_ctrl_c_saves_the_checkpoint_and_exits_130(tiny, tmp_path):
+@pytest.mark.parametrize('signum, status', [(signal.SIGINT, 130), (signal.SIGTERM, 143)],
+                         ids=['ctrl-c', 'sigterm'])
+def test_ctrl_c_or_sigterm_saves_the_steps_trained_until_then(tiny, tmp_path, signum, status):
+    import csv
     import subprocess
     import sys
+    import time
     from conftest import ROOT
     model = tmp_path / 'model.pth'
-    args = [*tiny, 'TRAINING_EPISODES=1000000', f'MODEL_PATH={model}', 'SAVE_VIDEO=False']
+    # no evaluation, so no checkpoint, before the signal: the only one is what the signal saved
+    args = [*tiny, 'TRAINING_EPISODES=1000000', 'EVAL_INTERVAL=1000000', f'MODEL_PATH={model}',
+            'SAVE_VIDEO=False']
     process = subprocess.Popen([sys.executable, os.path.join(ROOT, 'main.py'), *args], cwd=tmp_path,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                env={**os.environ, 'PYTHONUNBUFFERED': '1'},
                                # a shell that starts the tests in the background ignores SIGINT
                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     for line in process.stdout:      # wait until training is under way
-        if line.startswith('steps '):
+        if line.startswith('Training on'):
             break
-    process.send_signal(signal.SIGINT)
+    time.sleep(1.5)
+    process.send_signal(signum)
     out, _ = process.communicate(timeout=120)
-    assert process.returncode == 130
-    assert 'Interrupted: saved the checkpoint' in out
-    assert torch.load(model, weights_only=True)['episode'] > 0
+    assert process.returncode == status
+    name = 'Ctrl-C' if signum == signal.SIGINT else 'SIGTERM'
+    assert f'Interrupted by {name} at ' in out and f'Saved model to {model}' in out
+    checkpoint = torch.load(model, weights_only=True)
+    assert checkpoint['history'] == [] and checkpoint['updates'] > 0
+    with open(tmp_path / 'model' / 'training_log.csv') as f:     # a row for every update
+        rows = list(csv.DictReader(f))
+    assert [int(r['updates']) for r in rows] == list(range(1, checkpoint['updates'] + 1))
+    assert int(rows[-1]['env_steps']) == checkpoint['env_steps']
+
+
+def test_sigterm_in_the_final_evaluation_exits_143(tiny, tmp_path):
+    import subprocess
+    import sys
+    from conftest import ROOT
+    model = tmp_path / 'model.pth'
+    assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
+    # 20,000 greedy episodes of a barely trained car: seconds of evaluation
+    process = subprocess.Popen([sys.executable, os.path.join(ROOT, 'main.py'), 'TRAIN=False',
+                                f'MODEL_PATH={model}', 'EVAL_EPISODES=20000', 'SAVE_VIDEO=False'],
+                               cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env={**os.environ, 'PYTHONUNBUFFERED': '1'})
+    for line in process.stdout:
+        if line.startswith('Loaded model'):
+            break
+    process.send_signal(signal.SIGTERM)
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 143, err
+    assert 'Evaluation:' not in out and torch.load(model, weights_only=True)['episode'] > 0
 
 
 def test_ctrl_c_during_a_write_waits_until_the_file_is_whole(tmp_path):
@@ -409,9 +442,37 @@ def test_a_run_ends_with_a_summary(tiny, tmp_path):
     assert summary[0].startswith('  trained PolicyNetwork on MountainCar-v0; flags changed: ')
     assert 'TRAIN_TIME_LIMIT=300' in summary[0] and 'SAVE_VIDEO=False' in summary[0]
     assert summary[1].endswith('s of training') and 'env steps in' in summary[1]
-    assert 'test episodes: does NOT meet the threshold of -110' in summary[2] or \
-        'test episodes: meets the threshold of -110' in summary[2]
+    # the verdict is the test episodes' mean against the threshold
+    mean = float(summary[2].split('greedy mean return ')[1].split()[0])
+    verdict = 'meets' if mean >= -110 else 'does NOT meet'
+    assert summary[2] == f"  greedy mean return {mean:.2f} over 3 test episodes: {verdict} the threshold of -110"
+    evaluation = [line for line in result.stdout.splitlines() if line.startswith('Evaluation: ')]
+    assert evaluation[0].startswith(f"Evaluation: greedy mean return {mean:.2f} ")
     assert summary[3] == f'  files written: {tmp_path}/m.pth, model/training_log.csv, model/learning_curve.png'
+
+
+@pytest.mark.parametrize('flag, value', [('ENV_ID', 'MountainCarContinuous-v0'), ('POLICY', 'lstm')])
+def test_a_checkpoint_is_not_evaluated_as_what_it_is_not(tiny, tmp_path, flag, value):
+    model = tmp_path / 'm.pth'
+    assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
+    result = run_main(['TRAIN=False', f'MODEL_PATH={model}', f'{flag}={value}'], tmp_path)
+    assert result.returncode == 2 and len(result.stderr.splitlines()) == 1
+    default = {'ENV_ID': 'MountainCar-v0', 'POLICY': 'mlp'}[flag]
+    assert result.stderr.startswith(f"main.py: error: {flag}={value}: MODEL_PATH={model} was "
+                                    f"trained with {flag}={default}")
+    assert 'Loaded model' not in result.stdout
+
+
+def test_evaluating_a_checkpoint_lists_only_the_flags_that_act(tiny, tmp_path):
+    model = tmp_path / 'm.pth'
+    assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
+    result = run_main(['TRAIN=False', f'MODEL_PATH={model}', 'EVAL_EPISODES=5', 'SAVE_VIDEO=False',
+                       'LEARNING_RATE=0.5', 'NUM_ENVS=2'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert 'not read when TRAIN=False evaluates a checkpoint: LEARNING_RATE=0.5, NUM_ENVS=2' in result.stdout
+    changed = result.stdout.split('Summary:\n')[1].splitlines()[0]
+    assert changed == (f"  evaluated PolicyNetwork on MountainCar-v0; flags changed: TRAIN=False, "
+                       f"SAVE_VIDEO=False, EVAL_EPISODES=5, MODEL_PATH={model} (the command line)")
 
 
 def test_a_diverging_run_stops_with_one_line_and_keeps_a_finite_checkpoint(tiny, tmp_path):
@@ -485,6 +546,31 @@ def test_a_resumed_run_ends_where_the_uninterrupted_run_ends(tiny, tmp_path, var
     # the same evaluations, on the same fresh validation seeds
     assert [(r['first_seed'], r['returns']) for r in resumed.history] == \
         [(r['first_seed'], r['returns']) for r in whole.history]
+
+
+@pytest.mark.parametrize('variant', [[], ['POLICY=lstm', 'HIDE_VELOCITY=True']], ids=['mlp', 'lstm'])
+def test_legs_that_end_mid_batch_train_the_policy_of_one_run(tiny, tmp_path, variant):
+    """MAX_ENV_STEPS=1000, then RESUME=True with 2000, 3000, ...: legs end mid-batch (a batch is
+    8 episodes of up to 300 steps), keep the batch so far in their checkpoint, and make the
+    updates of one run to the end."""
+    path = str(tmp_path / 'm.pth')
+    batches = [*tiny, *variant, 'TRAINING_EPISODES=1000000', 'EPISODES_PER_UPDATE=8', 'UPDATE_STEPS=None']
+    config = main.parse_flags([*batches, f'MODEL_PATH={path}'])
+    leg, legs = 1000, 8
+    whole = tiny_trainer([*batches, f'MAX_ENV_STEPS={leg * legs}'])
+    waiting = []          # the finished episodes each leg's checkpoint keeps for the next
+    for k in range(1, legs + 1):
+        trainer = main.build_trainer({**config, 'RESUME': k > 1}, torch.device('cpu'))
+        if k > 1:
+            trainer.load_checkpoint(path)
+        trainer.train(config['TRAINING_EPISODES'], leg * k, 1e9, save_model=True, quiet=True)
+        trainer.envs.close()
+        waiting.append(len(trainer.pending))
+    assert sum(n > 0 for n in waiting[:-1]) >= 2, waiting      # most legs did end mid-batch
+    assert (trainer.env_steps, trainer.episode, trainer.updates) == \
+        (whole.env_steps, whole.episode, whole.updates)
+    assert torch.equal(params_of(trainer.policy_network), params_of(whole.policy_network))
+    assert torch.equal(params_of(main.load_policy(path)), params_of(whole.average_policy))
 
 
 def test_stale_temporary_files_of_a_killed_run_are_removed(tiny, tmp_path):

@@ -138,6 +138,28 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_its_trial_runs_again(tiny, 
     assert not [f for f in os.listdir(tmp_path) if '.tmp' in f]
 
 
+def test_a_worker_given_sigterm_leaves_its_trial_as_ctrl_c_does(tiny, tmp_path):
+    args = study_args(tiny, tmp_path, 'FINETUNE_TRIALS=2', 'FINETUNE_STEPS=40000')
+    worker = start_worker(args, tmp_path)
+    deadline = time.time() + 120
+    running = []
+    while not running and time.time() < deadline:
+        time.sleep(0.2)
+        if (tmp_path / 'study.log').exists():
+            running = [t for t in load_study(tmp_path / 'study.log').trials
+                       if t.state.name == 'RUNNING']
+    worker.send_signal(signal.SIGTERM)
+    assert worker.wait(timeout=120) == 143
+    assert running, "no trial was running"
+    # marked failed at once (not left RUNNING for a heartbeat to find), and not counted
+    study = load_study(tmp_path / 'study.log')
+    assert study.trials[running[0].number].state.name == 'FAIL'
+    assert len(counted_trials(study)) == 0
+    result = run_main(args, tmp_path)          # the next worker runs the study to its budget
+    assert result.returncode == 0, result.stderr
+    assert states(load_study(tmp_path / 'study.log')) == ['COMPLETE', 'COMPLETE']
+
+
 def test_a_lost_last_trial_queued_again_runs_before_the_study_ends(tiny, tmp_path):
     # Trial 0 finished, trial 1 lost (RUNNING, its worker gone) in a study of 2: the rerun that
     # is queued for it counts toward the budget, which must not end the study before it runs.
