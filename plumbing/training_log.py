@@ -143,11 +143,13 @@ def draw_learning_curve(rows, path, env_id, action_repeat):
         top.axhline(threshold, color='C2', linestyle='--', label=f"the env's threshold ({threshold:g})")
     best = BEST_GREEDY_RETURN.get((env_id, action_repeat))
     if best is not None:
-        top.axhline(best, color='C3', linestyle=':', label=f"the best there is, each action held "
-                    f"for {action_repeat} env steps ({best:g} held out)")
+        top.axhline(best, color='C3', linestyle=':',
+                    label=f"the best there is, held {action_repeat} steps ({best:g})")
     top.set_ylabel('greedy return')
     top.set_title(f'REINFORCE on {env_id}')
-    top.legend(loc='upper left', fontsize=8)     # the corner a rising curve leaves empty
+    low, high = top.get_ylim()
+    top.set_ylim(low, high + 0.35 * (high - low))      # room above the curve for the legend
+    top.legend(loc='upper left', ncol=2, fontsize=8)
     middle.plot(steps, [r['return'] for r in rows], color='C1', linewidth=0.8)
     middle.set_yscale('symlog', linthresh=100)    # early returns are -10,000, late ones -110
     middle.set_ylabel('training return')
