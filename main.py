@@ -116,16 +116,13 @@ FLAGS = command_line.flag_names(globals())
 # The variants: another ENV_ID or POLICY was measured with other values of some flags, written
 # FLAG: (its value above, the variant's). A variant sets a flag only while its line above holds
 # the first value, so an edit of yours always wins; a run prints what set each flag.
-# What the three share: 4 envs, an update per 8 episodes or 1,024 env steps, each action held
-# for 4 steps, training episodes cut at 10,000, and the rates and gamma measured with those.
+# What the Gaussian and the LSTM share: 4 envs, an update per 8 episodes or 1,024 env steps, each
+# action held for 4 steps, training episodes cut at 10,000, and the rates and gamma measured with them.
 FOUR_ENVS_HOLDING_4 = {'GAMMA': (0.998, 0.9964), 'LEARNING_RATE': (1.06e-3, 1.26e-3),
                        'VALUE_LEARNING_RATE': (9.82e-4, 1.15e-3), 'ENTROPY_COEF': (0.0483, 0.0074),
                        'POLICY_AVERAGE': (0.0821, 0.61), 'NUM_ENVS': (8, 4),
                        'EPISODES_PER_UPDATE': (4, 8), 'UPDATE_STEPS': (512, 1024),
                        'TRAIN_TIME_LIMIT': (5_000, 10_000), 'ACTION_REPEAT': (8, 4)}
-# What the two slower learners add: a stop at -105, confirmed on 500 episodes, within 20 minutes
-STOP_AT_105_WITHIN_20_MIN = {'STOP_RETURN': (-100.0, -105.0), 'CONFIRM_EPISODES': (1000, 500),
-                             'MAX_TRAIN_SECONDS': (540.0, 1200.0)}
 VARIANTS = {
     # the Gaussian: its rewards are not all -1 (an energy cost, +100 at the flag), so no
     # evaluation may give up; it stops at a confirmed 93, above the env's threshold of 90
@@ -133,14 +130,17 @@ VARIANTS = {
                                              'STOP_RETURN': (-100.0, 93.0),
                                              'CONFIRM_EPISODES': (1000, 500),
                                              'EVAL_GIVE_UP': (True, False)},
-    # the LSTM: smaller steps, a bigger entropy bonus, bigger batches (at the MLP's, it collapsed)
-    ('POLICY', 'lstm'): {**FOUR_ENVS_HOLDING_4, **STOP_AT_105_WITHIN_20_MIN,
-                         'LEARNING_RATE': (1.06e-3, 6e-4), 'ENTROPY_COEF': (0.0483, 0.02),
-                         'EPISODES_PER_UPDATE': (4, 16), 'UPDATE_STEPS': (512, 4096)},
-    # the CNN: every step renders a frame, so fewer evaluation episodes, smaller learning rates
-    ('POLICY', 'cnn'): {**FOUR_ENVS_HOLDING_4, **STOP_AT_105_WITHIN_20_MIN,
-                        'EVAL_EPISODES': (100, 20), 'LEARNING_RATE': (1.06e-3, 2.5e-4),
-                        'VALUE_LEARNING_RATE': (9.82e-4, 2.5e-4)},
+    # the LSTM: smaller steps, a bigger entropy bonus, bigger batches (at the MLP's, it collapsed);
+    # a stop at -105, confirmed on 500 episodes, within 20 minutes
+    ('POLICY', 'lstm'): {**FOUR_ENVS_HOLDING_4, 'LEARNING_RATE': (1.06e-3, 6e-4),
+                         'ENTROPY_COEF': (0.0483, 0.02), 'EPISODES_PER_UPDATE': (4, 16),
+                         'UPDATE_STEPS': (512, 4096), 'STOP_RETURN': (-100.0, -105.0),
+                         'CONFIRM_EPISODES': (1000, 500), 'MAX_TRAIN_SECONDS': (540.0, 1200.0)},
+    # the CNN: the MLP's flags with smaller learning rates; a stop at -105, confirmed on 500
+    # episodes, within 6M env steps (its seconds stay a safety cap), the same on any machine
+    ('POLICY', 'cnn'): {'LEARNING_RATE': (1.06e-3, 5e-4), 'VALUE_LEARNING_RATE': (9.82e-4, 5e-4),
+                        'STOP_RETURN': (-100.0, -105.0), 'CONFIRM_EPISODES': (1000, 500),
+                        'MAX_ENV_STEPS': (20_000_000, 6_000_000)},
 }
 
 
@@ -341,10 +341,10 @@ class RNNPolicyNetwork(Policy):
 
 
 class CNNPolicyNetwork(PolicyNetwork):
-    """3.1.1: pi(a|frames; theta), a convolutional network over the env's last two rendered
-    frames, gray and 8 times smaller (plumbing/envs.py): one shows where the car is, two where it
-    is going. Smaller than the article's (the Atari network's 32, 64, 64 filters and 512 units:
-    2.4M multiply-adds a frame here, against 0.7M), as the CPU that runs it also renders."""
+    """3.1.1: pi(a|frames; theta), a convolutional network over the env's last two frames, gray
+    and 8 times smaller (plumbing/envs.py; in training, gymnasium's own frames from a table): one
+    shows where the car is, two where it is going. Smaller than the article's (the Atari network's
+    32, 64, 64 filters and 512 units: 2.4M multiply-adds a frame here, against 0.7M) for a CPU."""
     frames = True
 
     def __init__(self, frame_shape, action_dim, hidden_dim=128):

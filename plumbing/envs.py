@@ -1,11 +1,13 @@
 """The environments behind one interface: gymnasium's envs (GymnasiumEnvs, with the frames that
-POLICY='cnn' sees), and MountainCar-v0's cars as numpy arrays (the vector env).
+POLICY='cnn' sees), and MountainCar-v0's cars as numpy arrays (the vector env), their frames
+looked up in a table of gymnasium's own.
 
 make_envs(n, make_env, ...) gives either a MountainCarVector or a GymnasiumEnvs of main.py's
 make_env; both have reset(seeds), step(actions, which=None) -> observations, rewards,
 terminated, truncated, env steps, reset_one(i), state(i) / restore(i, saved) for checkpoints,
 and close().
 """
+import functools
 import os
 
 import gymnasium as gym
@@ -40,31 +42,73 @@ def observed(env, frames=False):
 
 class FrameObservation(gym.ObservationWrapper):
     """The observation is the env's own rendered frame (600x400 RGB), in gray and 8 times
-    smaller (75x50, each pixel the mean of an 8x8 block, so a move of a fraction of a pixel
-    still changes it), inverted so that the background is 0 and the car, the track and the
-    flag are bright. FrameStackObservation then stacks the last FRAME_STACK of them."""
-    BLOCK = 8
+    smaller (see small_gray). FrameStackObservation then stacks the last FRAME_STACK of them."""
 
     def __init__(self, env):
         super().__init__(env)
-        shape = (env.unwrapped.screen_height // self.BLOCK, env.unwrapped.screen_width // self.BLOCK)
+        shape = (env.unwrapped.screen_height // BLOCK, env.unwrapped.screen_width // BLOCK)
         self.observation_space = gym.spaces.Box(0, 255, shape, dtype=np.uint8)
 
     def observation(self, observation):
-        # the track and the car are gray: one channel will do
-        gray = self.env.render()[..., 1].astype(np.uint16)
-        h, w, b = *self.observation_space.shape, self.BLOCK
-        rows = gray.reshape(h, b, w * b).sum(axis=1)        # the sum of each band of 8 rows ...
-        blocks = rows.reshape(h, w, b).sum(axis=2)          # ... and of 8 columns in each band
-        return 255 - (blocks // b ** 2).astype(np.uint8)
+        return small_gray(self.env.render())
+
+
+# The side of the square of screen pixels that one pixel of a frame averages
+BLOCK = 8
+
+
+def small_gray(frame):
+    """A rendered frame (H x W x 3) as the CNN sees it: one channel (the track and the car are
+    gray), each pixel the mean of a BLOCK x BLOCK square (so a move of a fraction of a pixel still
+    changes it), inverted so that the background is 0 and the car, the track and the flag bright."""
+    gray = frame[..., 1].astype(np.uint16)
+    h, w = gray.shape[0] // BLOCK, gray.shape[1] // BLOCK
+    rows = gray.reshape(h, BLOCK, w * BLOCK).sum(axis=1)    # the sum of each band of rows ...
+    blocks = rows.reshape(h, w, BLOCK).sum(axis=2)          # ... and of columns in each band
+    return 255 - (blocks // BLOCK ** 2).astype(np.uint8)
+
+
+class FrameTable:
+    """MountainCar-v0's frames at the network's size for the price of a lookup: gymnasium's own
+    render, made small and gray by small_gray, drawn once for each of BINS positions from the
+    left wall to the right end. The picture depends on the car's position alone (the track and
+    the flag never move; the car is drawn at pos, turned by cos(3 pos)), so a position's frame is
+    its nearest bin's, half a screen pixel away at most (tests/test_frames.py: how close)."""
+    BINS = 1200
+
+    def __init__(self, env_id):
+        env = gym_make(env_id, frames=True).unwrapped
+        env.reset(seed=0)
+        self.low, self.high = env.min_position, env.max_position
+        self.frames = np.stack([self.drawn(env, position)
+                                for position in np.linspace(self.low, self.high, self.BINS)])
+        env.close()
+
+    @staticmethod
+    def drawn(env, position):
+        env.state = np.array([position, 0.0])
+        return small_gray(env.render())
+
+    def __call__(self, positions):
+        """The frames of cars at positions (an array): (n, H, W) uint8."""
+        bins = np.rint((positions - self.low) / (self.high - self.low) * (self.BINS - 1))
+        return self.frames[bins.astype(np.int64)]
+
+
+@functools.cache
+def frame_table(env_id):
+    """The FrameTable of env_id, drawn once in a process (1,200 renders)."""
+    return FrameTable(env_id)
 
 
 def make_envs(n, make_env, env_id, frames=False, action_repeat=1, vector=False, **kwargs):
     """n envs of env_id behind one interface: with vector=True, MountainCar-v0's cars as numpy
     arrays (MountainCarVector: gymnasium's physics, and the action hold of main.py's
-    ActionRepeat, for all cars at once); else n gymnasium envs of make_env (main.py's)."""
-    if vector and env_id == MountainCarVector.ENV_ID and not frames and not kwargs.get('render_mode'):
-        return MountainCarVector(n, kwargs.get('max_episode_steps'), action_repeat)
+    ActionRepeat, for all cars at once; with frames=True, MountainCarFrames, whose frames come
+    from a FrameTable); else n gymnasium envs of make_env (main.py's)."""
+    if vector and env_id == MountainCarVector.ENV_ID and not kwargs.get('render_mode'):
+        cars = MountainCarFrames if frames else MountainCarVector
+        return cars(n, kwargs.get('max_episode_steps'), action_repeat)
     return GymnasiumEnvs([make_env(env_id, frames, action_repeat, **kwargs) for _ in range(n)])
 
 
@@ -126,8 +170,8 @@ class MountainCarVector:
     the last bit either way, and its collection takes a third of the time: each gymnasium step
     is a few Python calls through its wrappers, and those calls, not the physics, were most of
     a training step (benchmarks/README.md: where_time_goes). Gymnasium's CartPole has such a
-    vector env of its own; MountainCar has none. The rendered frames of POLICY='cnn' and the
-    video need gymnasium's env."""
+    vector env of its own; MountainCar has none. POLICY='cnn' steps MountainCarFrames; the video
+    needs gymnasium's env."""
     ENV_ID = 'MountainCar-v0'
 
     def __init__(self, n, max_episode_steps=None, action_repeat=1):
@@ -197,6 +241,31 @@ class MountainCarVector:
 
     def close(self):
         self.car.close()
+
+
+class MountainCarFrames(MountainCarVector):
+    """POLICY='cnn' on the vector env: each car observes its last FRAME_STACK frames, oldest
+    first, the reset frame standing in for those before it, as gymnasium's env in FrameObservation
+    and FrameStackObservation observes them; the frames come from the FrameTable, not pygame."""
+
+    def __init__(self, n, max_episode_steps=None, action_repeat=1):
+        super().__init__(n, max_episode_steps, action_repeat)
+        self.table = frame_table(self.ENV_ID)
+        shape = (FRAME_STACK, *self.table.frames.shape[1:])
+        self.observation_space = gym.spaces.Box(0, 255, shape, dtype=np.uint8)
+        self.stacks = np.zeros((n, *shape), dtype=np.uint8)
+
+    def reset_one(self, i):
+        super().reset_one(i)
+        self.stacks[i] = self.table(self.position[[i]])      # the reset frame, FRAME_STACK times
+        return self.stacks[i].copy()
+
+    def step(self, actions, which=None):
+        which = np.arange(len(self)) if which is None else np.asarray(which)
+        _, rewards, terminated, truncated, env_steps = super().step(actions, which)
+        newest = self.table(self.position[which])[:, None]
+        self.stacks[which] = np.concatenate([self.stacks[which, 1:], newest], axis=1)
+        return self.stacks[which].copy(), rewards, terminated, truncated, env_steps
 
 
 def car_step(car, position, velocity, action):

@@ -16,9 +16,9 @@ from plumbing.episodes import UPDATE_CHUNK
 from plumbing.errors import UsageError
 
 # Bytes that one env takes, measured with tests/test_memory.py's env_bytes: a car of the vector
-# env (its random generator, mostly), a gymnasium env, and a gymnasium env that renders its frames
-# (pygame's 600x400 picture and its copies).
-ENV_BYTES = {'vector': 1_000, 'gymnasium': 3_000, 'frames': 2_000_000}
+# env (its random generator, mostly), a gymnasium env, a gymnasium env that renders its frames
+# (pygame's 600x400 picture and its copies), and a car of the vector env with its frames.
+ENV_BYTES = {'vector': 1_000, 'gymnasium': 3_000, 'frames': 2_000_000, 'vector_frames': 14_000}
 FLOAT_BYTES = 4
 # Copies of each weight that training keeps: the weights, their gradient and Adam's two moments;
 # the policy also has its running average (POLICY_AVERAGE).
@@ -82,20 +82,22 @@ def network_bytes(config, policy_numbers, value_numbers):
 def training_env_bytes(config, frames, make_env):
     """One training env, and for POLICY='cnn' the frames of the episode it is in the middle of
     (up to TRAIN_TIME_LIMIT env steps, a frame stack per action)."""
+    kind = validation_env(config)           # the training envs are of the same kind
     if not frames:
-        return ENV_BYTES['vector' if validation_env(config) == 'vector' else 'gymnasium']
+        return ENV_BYTES[kind]
     limit = config['TRAIN_TIME_LIMIT'] or 0      # no limit: the episodes' frames are not bounded
     env = make_env(config['ENV_ID'], frames=True)
     frame_bytes = int(np.prod(env.observation_space.shape))     # a stack of uint8 frames
     env.close()
-    return ENV_BYTES['frames'] + limit // config['ACTION_REPEAT'] * frame_bytes
+    return ENV_BYTES[kind] + limit // config['ACTION_REPEAT'] * frame_bytes
 
 
 def validation_env(config):
-    """The kind of env that validations and confirmations step (make_envs' choice)."""
-    if config['VECTOR_ENV'] and config['ENV_ID'] == 'MountainCar-v0' and config['POLICY'] != 'cnn':
-        return 'vector'
-    return 'frames' if config['POLICY'] == 'cnn' else 'gymnasium'
+    """The kind of env that training, validations and confirmations step (make_envs' choice)."""
+    frames = config['POLICY'] == 'cnn'
+    if config['VECTOR_ENV'] and config['ENV_ID'] == 'MountainCar-v0':
+        return 'vector_frames' if frames else 'vector'
+    return 'frames' if frames else 'gymnasium'
 
 
 def free_memory():

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import main
-from plumbing.envs import GymnasiumEnvs, MountainCarVector, car_step
+from plumbing.envs import GymnasiumEnvs, MountainCarFrames, MountainCarVector, car_step
 from test_runs import PushWithVelocity, interrupted_and_resumed, params_of, tiny_trainer
 
 
@@ -127,8 +127,10 @@ def test_a_checkpoint_of_one_env_resumes_on_the_other(tiny, tmp_path):
     assert torch.equal(params_of(resumed.policy_network), params_of(whole.policy_network))
 
 
-def test_frames_and_other_envs_stay_gymnasiums(tiny):
+def test_the_cnn_trains_on_the_vector_envs_frames_and_other_envs_stay_gymnasiums(tiny):
     config = main.parse_flags([*tiny, 'ENV_ID=MountainCarContinuous-v0'])
     assert isinstance(main.make_training_envs(config), GymnasiumEnvs)
     config = main.parse_flags([*tiny, 'POLICY=cnn'])
+    assert isinstance(main.make_training_envs(config), MountainCarFrames)
+    config = main.parse_flags([*tiny, 'POLICY=cnn', 'VECTOR_ENV=False'])
     assert isinstance(main.make_training_envs(config), GymnasiumEnvs)

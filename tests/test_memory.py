@@ -78,7 +78,8 @@ def resident():
     with open('/proc/self/statm') as f:
         return int(f.read().split()[1]) * os.sysconf('SC_PAGE_SIZE')
 kind, env_id, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-kwargs = {'vector': dict(vector=True), 'gymnasium': {}, 'frames': dict(frames=True)}[kind]
+kwargs = {'vector': dict(vector=True), 'gymnasium': {}, 'frames': dict(frames=True),
+          'vector_frames': dict(vector=True, frames=True)}[kind]
 kwargs.update(make_env=make_env, env_id=env_id)
 make_envs(1, **kwargs).close()     # what the first env loads (modules, pygame) is not a cost per env
 before = resident()
@@ -100,7 +101,8 @@ def env_bytes(kind, env_id, n):
 @pytest.mark.parametrize('kind, env_id, n', [('vector', 'MountainCar-v0', 100_000),
                                              ('gymnasium', 'MountainCar-v0', 5_000),
                                              ('gymnasium', 'MountainCarContinuous-v0', 5_000),
-                                             ('frames', 'MountainCar-v0', 50)])
+                                             ('frames', 'MountainCar-v0', 50),
+                                             ('vector_frames', 'MountainCar-v0', 20_000)])
 def test_an_envs_bytes_are_a_lower_bound_of_what_it_takes(kind, env_id, n):
     measured = env_bytes(kind, env_id, n)
     assert memory.ENV_BYTES[kind] <= measured <= 3 * memory.ENV_BYTES[kind], measured

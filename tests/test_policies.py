@@ -95,17 +95,14 @@ def test_a_continuous_run_end_to_end_and_its_checkpoint_evaluated_as_trained(tmp
     assert (tmp_path / 'v.mp4').stat().st_size > 0
 
 
-def test_env_defaults_apply_unless_the_flag_is_given():
-    assert main.parse_flags(['ENV_ID=MountainCarContinuous-v0'])['STOP_RETURN'] == 93.0
-    assert main.parse_flags(['ENV_ID=MountainCarContinuous-v0', 'STOP_RETURN=80'])['STOP_RETURN'] == 80.0
+def test_a_variants_values_apply_unless_the_flag_is_given():
+    for (flag, value), changes in main.VARIANTS.items():
+        for name, (written_against, changed) in changes.items():
+            if (flag, name) == ('ENV_ID', 'EVAL_GIVE_UP'):
+                continue                 # refused for the Gaussian, below
+            config = main.parse_flags([f'{flag}={value}', f'{name}={written_against}'])
+            assert config[name] == written_against and config.origins[name] == 'the command line'
     assert main.parse_flags([])['STOP_RETURN'] == main.STOP_RETURN
-    # the variants keep the actions and the stop rule they were measured with
-    for variant, repeat in (('POLICY=lstm', 4), ('POLICY=cnn', 4),
-                            ('ENV_ID=MountainCarContinuous-v0', 1)):
-        config = main.parse_flags([variant])
-        assert config['ACTION_REPEAT'] == repeat and config['CONFIRM_EPISODES'] == 500
-    assert main.parse_flags(['POLICY=lstm'])['STOP_RETURN'] == -105.0
-    assert main.parse_flags(['POLICY=cnn', 'ACTION_REPEAT=1'])['ACTION_REPEAT'] == 1
     with pytest.raises(main.UsageError, match='EVAL_GIVE_UP=True needs MountainCar-v0'):
         main.parse_flags(['ENV_ID=MountainCarContinuous-v0', 'EVAL_GIVE_UP=True'])
 
@@ -231,12 +228,9 @@ def test_a_cnn_run_end_to_end_and_its_checkpoint_evaluated_as_trained(tiny, tmp_
 
 
 def test_cnn_defaults_and_refusals():
-    assert main.parse_flags(['POLICY=cnn'])['MAX_TRAIN_SECONDS'] == 1200.0
-    assert main.parse_flags(['POLICY=cnn', 'MAX_TRAIN_SECONDS=60'])['MAX_TRAIN_SECONDS'] == 60.0
-    assert main.parse_flags(['POLICY=lstm'])['LEARNING_RATE'] == 6e-4
-    assert main.parse_flags(['POLICY=lstm', 'LEARNING_RATE=1e-3'])['LEARNING_RATE'] == 1e-3
-    assert main.parse_flags(['POLICY=lstm'])['EPISODES_PER_UPDATE'] == 16
-    assert main.parse_flags(['POLICY=lstm', 'EPISODES_PER_UPDATE=4'])['EPISODES_PER_UPDATE'] == 4
+    # the CNN's budget is in env steps, the same run on any machine; its seconds stay a safety cap
+    cnn = main.parse_flags(['POLICY=cnn'])
+    assert cnn['MAX_ENV_STEPS'] < main.MAX_ENV_STEPS and cnn['MAX_TRAIN_SECONDS'] == main.MAX_TRAIN_SECONDS
     assert main.parse_flags([])['LEARNING_RATE'] == main.LEARNING_RATE
     with pytest.raises(main.UsageError, match='HIDE_VELOCITY=True'):
         main.parse_flags(['POLICY=cnn', 'HIDE_VELOCITY=True'])

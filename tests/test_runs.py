@@ -35,6 +35,18 @@ def test_same_seed_same_run(tiny):
     assert not torch.equal(params_of(a.policy_network), params_of(c.policy_network))
 
 
+def test_the_default_run_learns():
+    """The default flags, SEED=0: a validation evaluation at the env's threshold (-110) within
+    500,000 env steps (here, the first comes at 300,409; SEED=0..4's at 250,325 .. 400,271). A
+    change that breaks learning fails here, in seconds."""
+    config = main.parse_flags(['MAX_ENV_STEPS=500000', 'SAVE_VIDEO=False'])
+    trainer = main.build_trainer(config, torch.device('cpu'))
+    trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'], 1e9, save_model=False, quiet=True)
+    trainer.envs.close()
+    reached = [r['env_steps'] for r in trainer.history if r['complete'] and r['mean'] >= -110]
+    assert reached and reached[0] <= 500_000, [(r['env_steps'], r['mean']) for r in trainer.history]
+
+
 def test_evaluations_do_not_touch_the_learning(tiny):
     # benchmarks/first_threshold.py and every figure measured with another EVAL_INTERVAL rest on this: how often
     # a run evaluates changes what it sees of the policy, not the policy
