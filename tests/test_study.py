@@ -91,6 +91,18 @@ def start_worker(args, cwd):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
+def running_trials(storage, seconds=120):
+    """The trials of the study in storage that a worker is running, once there are any (its
+    flags drawn), waiting at most seconds for them; [] if none came."""
+    deadline, running = time.time() + seconds, []
+    while not running and time.time() < deadline:
+        time.sleep(0.2)
+        if storage.exists():
+            running = [t for t in load_study(storage).trials if t.state.name == 'RUNNING'
+                       and len(t.params) == len(main.Optimizer.SEARCH_SPACE)]
+    return running
+
+
 def run_two_workers(args, cwd):
     workers = [start_worker(args, cwd) for _ in range(2)]
     outputs = [w.communicate(timeout=600) for w in workers]
@@ -112,14 +124,7 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_its_trial_runs_again(tiny, 
     # Longer trials (40,000 steps) so that the kill lands inside one
     args = study_args(tiny, tmp_path, 'FINETUNE_TRIALS=2', 'FINETUNE_STEPS=40000')
     worker = start_worker(args, tmp_path)
-    deadline = time.time() + 120
-    running = []
-    while not running and time.time() < deadline:
-        time.sleep(0.2)
-        if (tmp_path / 'study.log').exists():
-            running = [t for t in load_study(tmp_path / 'study.log').trials
-                       if t.state.name == 'RUNNING'
-                       and len(t.params) == len(main.Optimizer.SEARCH_SPACE)]
+    running = running_trials(tmp_path / 'study.log')
     worker.send_signal(signal.SIGKILL)
     worker.wait()
     assert running, "no trial was running"
@@ -141,13 +146,7 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_its_trial_runs_again(tiny, 
 def test_a_worker_given_sigterm_leaves_its_trial_as_ctrl_c_does(tiny, tmp_path):
     args = study_args(tiny, tmp_path, 'FINETUNE_TRIALS=2', 'FINETUNE_STEPS=40000')
     worker = start_worker(args, tmp_path)
-    deadline = time.time() + 120
-    running = []
-    while not running and time.time() < deadline:
-        time.sleep(0.2)
-        if (tmp_path / 'study.log').exists():
-            running = [t for t in load_study(tmp_path / 'study.log').trials
-                       if t.state.name == 'RUNNING']
+    running = running_trials(tmp_path / 'study.log')
     worker.send_signal(signal.SIGTERM)
     assert worker.wait(timeout=120) == 143
     assert running, "no trial was running"
