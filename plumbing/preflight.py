@@ -34,8 +34,7 @@ def check_before_any_work(config, check_config, build_networks, make_env):
             evaluated_class = saved.get('policy_class', 'PolicyNetwork')
     if config['LOAD_PARAMS'] and not config['FINETUNE']:
         load_params(config['PARAMS_PATH'], config, check_config)
-    if config['TRAIN'] or not config['FINETUNE']:
-        check_memory(config, build_networks, make_env, evaluated_class)
+    check_memory(config, build_networks, make_env, evaluated_class)   # a study's trials train too
     for flag in written_flags(config):
         check_writable(flag, config[flag])
         remove_stale_temporaries(config[flag])

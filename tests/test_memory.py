@@ -14,12 +14,14 @@ from plumbing import memory, preflight
 GIB = 2 ** 30
 
 
-def test_a_network_that_cannot_fit_is_refused_in_one_line_before_any_work(tmp_path):
-    result = run_main(['HIDDEN_DIM=1000000000'], tmp_path)
+@pytest.mark.parametrize('study', [[], ['FINETUNE=True', 'TRAIN=False']], ids=['run', 'study'])
+def test_a_network_that_cannot_fit_is_refused_in_one_line_before_any_work(tmp_path, study):
+    result = run_main(['HIDDEN_DIM=1000000000', *study], tmp_path)
     assert result.returncode == 2
     assert result.stderr.startswith("main.py: error: HIDDEN_DIM=1000000000: the networks ")
     assert 'GiB of memory' in result.stderr and len(result.stderr.splitlines()) == 1
-    assert 'Training on' not in result.stdout and os.listdir(tmp_path) == []
+    assert 'Training on' not in result.stdout and 'Optimizing' not in result.stdout
+    assert os.listdir(tmp_path) == []
 
 
 @pytest.mark.parametrize('flags, refused', [
