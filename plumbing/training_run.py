@@ -86,7 +86,7 @@ class TrainingRun:
         interval = self.trainer.config['EVAL_INTERVAL']
         return (self.trainer.env_steps // interval + 1) * interval
 
-    def after_update(self, episodes, stats, result, confirmation=None, solved=False):
+    def after_update(self, episodes, stats, result, confirmation, solved):
         """The update's row in the log and the bar; after an evaluation (result), its record, its
         line and the confirmation's, and the checkpoint. stats: update_policy's, None where no
         update; confirmation: the stop rule's evaluation on fresh seeds, if there was one."""

@@ -71,7 +71,7 @@ def test_the_vector_envs_frames_step_as_gymnasiums_frames_env(repeat):
     gymnasium.close()
 
 
-def test_the_cnn_trains_on_the_table_and_is_tested_on_gymnasiums_frames(tiny, tmp_path):
+def test_the_cnn_trains_on_the_table_and_is_tested_on_gymnasiums_frames(tiny):
     config = main.parse_flags([*tiny, 'POLICY=cnn', 'TRAINING_EPISODES=8', 'EVAL_INTERVAL=100000'])
     trainer = main.build_trainer(config, 'cpu')
     assert type(trainer.envs).__name__ == 'MountainCarFrames'
