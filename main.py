@@ -53,6 +53,7 @@ TRAINING_EPISODES = 100_000   # most training episodes (article: 1,000); a run s
 FINETUNE_TRIALS = 40          # trials of the study, counted across all its workers (article: 100)
 GAMMA = 0.998                 # discount per env step: an action held k steps, gamma^k (article: 0.99)
 LEARNING_RATE = 1.06e-3       # Adam learning rate of the policy network (article: 1e-3)
+LR_HALF_LIFE = None           # env steps in which the policy's learning rate halves; None: constant
 # What its code fixed: the env, the network, the device, the seed
 ENV_ID = 'MountainCar-v0'     # the Gymnasium env; 'MountainCarContinuous-v0': the Gaussian policy
 POLICY = 'mlp'                # 'mlp': feed-forward (4.2); 'lstm', 'cnn': recurrent, convolutional
@@ -77,6 +78,9 @@ UPDATE_STEPS = 512            # ... or once the finished ones hold this many env
 BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of the cut; False: 0
 MAX_LAG = None                # learn only from steps sampled <= this many updates ago; None: all
 VALUE_LEARNING_RATE = 9.82e-4  # Adam learning rate of the value network
+VALUE_UPDATES = 1             # steps that fit the value network to each batch's returns
+MAX_GRAD_NORM = None          # clip the policy gradient's norm to this before its step; None: never
+ADAM_BETA1 = 0.9              # Adam's beta_1 for both networks: how long its average of gradients is
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
 NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0, std 1
 POLICY_AVERAGE = 0.0821       # evaluate and save avg <- avg + this * (theta - avg); 1: theta itself
@@ -105,8 +109,8 @@ PARAMS_PATH = 'params.pkl'    # tuned flags: written by FINETUNE, read by LOAD_P
 LOAD_PARAMS = False           # True: train with the tuned flags in PARAMS_PATH
 STORAGE = 'model/study.log'   # a path ending in .log: a journal file; or postgresql://user:pw@host/db
 STUDY_NAME = 'reinforce'      # the study's name in STORAGE (a rerun continues it)
-FINETUNE_STEPS = 500_000      # env steps of training for each seed of a trial (all of them run)
-FINETUNE_SEEDS = 2            # training seeds per trial; its score is the mean over them
+FINETUNE_STEPS = 1_000_000    # most env steps of training for each seed of a trial (to its stop)
+FINETUNE_SEEDS = 3            # training seeds per trial; its score is the mean over them
 FINETUNE_SEED = 100           # the trials' first training seed (apart from SEED=0..4)
 HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker: run it again
 
@@ -477,18 +481,17 @@ class REINFORCE:
         self.gamma = config['GAMMA'] ** config['ACTION_REPEAT']
         # Each trainer builds its own Adam (the article passed one in, so Optuna's trials shared
         # its moments). foreach=True: one call per step for all weights (same numbers, sooner).
+        betas = (config['ADAM_BETA1'], 0.999)
         self.optimizer = optim.Adam(policy_network.parameters(), lr=config['LEARNING_RATE'],
-                                    foreach=True)
+                                    betas=betas, foreach=True)
         self.value_optimizer = optim.Adam(value_network.parameters(),
-                                          lr=config['VALUE_LEARNING_RATE'], foreach=True)
+                                          lr=config['VALUE_LEARNING_RATE'], betas=betas, foreach=True)
         self.continuous = isinstance(envs.action_space, gym.spaces.Box)
         self.rng = np.random.default_rng(config['SEED'])   # draws the training actions
         self.episode = self.env_steps = self.updates = 0   # finished episodes, env steps, updates
         self.validation_episodes, self.history = 0, []     # validation seeds used, evaluations
         self.observations = self.recorders = None          # each env's state and episode so far
         self.pending = []          # finished episodes of the batch being collected
-        # The article's __init__ also loaded MODEL_PATH whenever it existed, so that every run
-        # silently went on from the last one; here that is RESUME=True (load_checkpoint).
 
     def train(self, max_episodes, max_env_steps, max_seconds, save_model=True, quiet=False,
               on_evaluation=None, log=None):
@@ -620,13 +623,22 @@ class REINFORCE:
             (policy_loss * weight).backward()
             entropy += chunk_entropy.item() * weight
             loss += policy_loss.item() * weight
-        # REINFORCE: theta <- theta - lr * Adam(grad loss), a step up the estimated gradient
+        # REINFORCE: theta <- theta - lr * Adam(grad loss), a step up the estimated gradient.
+        # ADDED: lr = LEARNING_RATE * 2^(-env steps / LR_HALF_LIFE): late, big steps shake it loose
+        if config['LR_HALF_LIFE'] is not None:
+            self.optimizer.param_groups[0]['lr'] = config['LEARNING_RATE'] * 0.5 ** (self.env_steps / config['LR_HALF_LIFE'])
         check_finite('policy loss', loss, self.env_steps)
+        if config['MAX_GRAD_NORM'] is not None:   # ADDED: a step no longer than MAX_GRAD_NORM
+            nn.utils.clip_grad_norm_(self.policy_network.parameters(), config['MAX_GRAD_NORM'])
         self.optimizer.step()
         # ADDED: the average policy follows the trained one; the baseline takes its own step
         average_into(self.average_policy, self.policy_network, config['POLICY_AVERAGE'])
         if config['BASELINE']:
             self.value_optimizer.step()
+            for _ in range(config['VALUE_UPDATES'] - 1):   # more steps of the fit on this batch
+                self.value_optimizer.zero_grad()
+                self.fit_baseline(observations, returns, lengths)
+                self.value_optimizer.step()
         # The lag: how many updates older than this one the policy was that began each episode.
         lag = np.mean([self.updates - e.sampled_by[0] for e in episodes])
         self.updates += 1
@@ -653,7 +665,8 @@ class REINFORCE:
         checkpoints.save(self, path, network_args=policy_args(self.config, self.envs)[1])
 
     def load_checkpoint(self, path):
-        """RESUME=True: the run saved at path, to go on exactly where it stopped."""
+        """RESUME=True: the run saved at path, to go on exactly where it stopped (the article's
+        __init__ loaded MODEL_PATH whenever it existed: every run went on from the last)."""
         checkpoints.load(self, path, Episode)
 
 
@@ -722,18 +735,26 @@ class Optimizer:
     """4.4: the article's Optuna wrapper (not a torch optimizer: REINFORCE builds its own Adam).
     The article reused one network for every trial and kept its study in memory; here every
     trial trains fresh networks, and the study lives in STORAGE, which a rerun continues and any
-    number of workers share. A trial's score: the greedy mean return on validation seeds after
-    FINETUNE_STEPS env steps, averaged over FINETUNE_SEEDS training seeds (luck is worth points)."""
+    number of workers share. A trial's score is what a user waits for (the article's was the
+    mean training reward): the env steps until the averaged policy first scores the threshold
+    (-110) on fixed validation starts, checked every 10,000, the mean over FINETUNE_SEEDS
+    training seeds (a mean, not a median: a seed that is slow counts); and it wins only where
+    every seed's run goes on to STOP_RETURN within FINETUNE_STEPS: stops there, confirmed, or
+    ends with a policy that scores it on the fixed starts (as many episodes as a confirmation)."""
 
     # (low, high): drawn on a log scale; a list: the values to try. Every default lies inside.
     SEARCH_SPACE = {
-        'LEARNING_RATE': (1e-4, 1e-2),         # above 1e-2 the policy diverges
+        'LEARNING_RATE': (3e-4, 1e-2),         # above 1e-2 the policy diverges
         'GAMMA': (0.99, 0.999),                # below 0.99 it sees ~100 steps ahead, the task's length
         'VALUE_LEARNING_RATE': (3e-4, 3e-2), 'ENTROPY_COEF': (1e-3, 5e-2), 'POLICY_AVERAGE': (0.01, 1.0),
-        'NUM_ENVS': [4, 8, 16, 32], 'EPISODES_PER_UPDATE': [1, 2, 4, 8, 16],
-        'UPDATE_STEPS': [512, 1024, 2048, 4096, 8192], 'TRAIN_TIME_LIMIT': [2000, 5000, 10000],
-        'ACTION_REPEAT': [1, 2, 4, 8],
+        'NUM_ENVS': [1, 2, 4, 8, 16], 'EPISODES_PER_UPDATE': [1, 2, 4, 8],
+        'UPDATE_STEPS': [128, 256, 512, 1024, 2048], 'TRAIN_TIME_LIMIT': [1000, 2000, 5000, 10000],
+        'ACTION_REPEAT': [2, 4, 8], 'VALUE_UPDATES': [1, 2, 4, 8], 'ADAM_BETA1': [0.5, 0.7, 0.9],
+        'HIDDEN_DIM': [32, 64, 128, 256], 'MAX_GRAD_NORM': [None, 0.5, 2.0],
+        'LR_HALF_LIFE': [None, 100_000, 200_000, 400_000, 800_000],
     }
+    CHECK_EVERY = 10_000      # env steps between two checks of a trial on the fixed starts
+
     def __init__(self, config, device):
         self.config = config
         self.device = device
@@ -751,22 +772,30 @@ class Optimizer:
         trial.study.sampler = optuna.samplers.TPESampler(seed=self.config['SEED'] * 100_000
                                                          + trial.number)
         studies.refuse_past_the_budget(trial, self.config['FINETUNE_TRIALS'])
-        # Every trial spends its whole budget, FINETUNE_STEPS env steps a seed (the article: 100
-        # episodes, which shrink from thousands of steps to ~110), and evaluates in full (no
-        # EVAL_GIVE_UP: a given-up evaluation is only a bound, and the pruner compares values).
-        config = {**self.config, **self.suggest_flags(trial), 'STOP_RETURN': None,
-                  'EVAL_GIVE_UP': False}
-        scores = []
+        # Each seed trains until its stop rule confirms STOP_RETURN or FINETUNE_STEPS are spent
+        # (the article: 100 episodes, which shrink from thousands of steps to ~110).
+        config = {**self.config, **self.suggest_flags(trial), 'EVAL_INTERVAL': self.CHECK_EVERY}
+        steps, ends = [], []
         for k in range(config['FINETUNE_SEEDS']):
             trainer = build_trainer({**config, 'SEED': config['FINETUNE_SEED'] + k}, self.device)
+            race = studies.FirstThreshold(trial, k, config, lambda: self.score(trainer.average_policy))
             with studies.noting_divergence(trial), contextlib.closing(trainer.envs):
                 trainer.train(config['TRAINING_EPISODES'], config['FINETUNE_STEPS'],
                               config['MAX_TRAIN_SECONDS'], save_model=False, quiet=True,
-                              on_evaluation=lambda r: studies.report_evaluation(trial, k, r, config))
-            # on CONFIRM_EPISODES validation seeds: the same ones for every trial
-            scores.append(trainer.validate(config['CONFIRM_EPISODES'])['mean'])
-        trial.set_user_attr('scores', scores)
-        return float(np.mean(scores))
+                              on_evaluation=race.on_evaluation)
+            steps.append(race.steps())
+            # where it went on to STOP_RETURN: stopped, or its policy scores it on the fixed starts
+            stopped = trainer.history[-1]['solved']
+            ends.append({'env_steps': trainer.env_steps, 'stopped': stopped,
+                         'score': None if stopped else self.score(trainer.average_policy)})
+        studies.record_seeds(trial, steps, ends, config)
+        return float(np.mean(steps))
+
+    def score(self, policy):
+        """The greedy mean return on the study's fixed validation starts, in full."""
+        first_seed, n_episodes = studies.fixed_starts(self.config)
+        return evaluate_policy(policy, self.config['ENV_ID'], n_episodes, first_seed, self.device,
+                               vector=self.config['VECTOR_ENV'])['mean']
 
     def optimize(self, n_trials=100, save_params=True):
         """Runs trials until the study holds n_trials (this worker's and every other's), then

@@ -1,7 +1,7 @@
 """When does the policy first reach -110 held out, not by a lucky evaluation?
 
     python benchmarks/first_threshold.py [SEEDS=0,1,2,3,4] [--every 10000] [--episodes 1000]
-                                         [NAME=value ...]
+                                         [--starts 3000000] [NAME=value ...]
 
 time_to_solve.py counts the env steps to the run's first periodic evaluation at -110: 100
 episodes, every 50,000 env steps. That figure comes in steps of 50,000, and it is the first of
@@ -13,6 +13,10 @@ scored on the same `--episodes` held-out starts (seeds 3,000,000 on, as time_to_
 held-out figure). The run ends at the first of those scores at -110 or better. The held-out
 starts are the same every time, so a crossing depends far less on the luck of the starts than
 an evaluation on 100 fresh ones does; the standard error printed beside it says how much is left.
+
+--starts moves the starts elsewhere: to validation starts (1,000,000 .. 1,999,999, never the
+benchmarks' held-out ones) with training seeds apart from SEED=0..4 (SEEDS=100,101,...), it tries
+flags without tuning on what the benchmarks hold out.
 
 The held-out episodes of MountainCar-v0 run on the vector env (VECTOR_ENV; the same numbers as
 gymnasium's envs, tests/test_envs.py), which is what makes a thousand episodes at every point
@@ -34,7 +38,7 @@ class ReachedThreshold(Exception):
     pass
 
 
-def held_out_trainer(episodes, scores):
+def held_out_trainer(episodes, scores, first_start=HELDOUT_SEED):
     """A REINFORCE that scores its averaged policy on the held-out starts at each evaluation
     (appending to scores) and ends the run at the first score at the env's threshold."""
     class HeldOut(main.REINFORCE):
@@ -47,7 +51,7 @@ def held_out_trainer(episodes, scores):
             # same verdict, sooner
             give_up = threshold if self.config['EVAL_GIVE_UP'] else None
             score = main.evaluate_policy(self.average_policy, self.config['ENV_ID'], episodes,
-                                         HELDOUT_SEED, self.device, pass_mark=give_up, vector=True)
+                                         first_start, self.device, pass_mark=give_up, vector=True)
             scores.append({'env_steps': record['env_steps'], 'validation': record['mean'],
                            'heldout': score['mean'], 'standard_error': score['std'] / episodes ** 0.5})
             if score['mean'] >= threshold:
@@ -55,13 +59,13 @@ def held_out_trainer(episodes, scores):
     return HeldOut
 
 
-def first_crossing(seed, every, episodes, extra):
+def first_crossing(seed, every, episodes, extra, first_start=HELDOUT_SEED):
     """The held-out scores of one seed's run, up to its first at the threshold."""
     folder = tempfile.mkdtemp(prefix=f'first_threshold_{seed}_')
     config = main.parse_flags([f'SEED={seed}', 'SAVE_VIDEO=False', f'MODEL_PATH={folder}/model.pth',
                                'LOG_PATH=None', 'CURVE_PATH=None', *extra, f'EVAL_INTERVAL={every}'])
     scores, trainer = [], main.REINFORCE
-    main.REINFORCE = held_out_trainer(episodes, scores)   # build_trainer makes this one
+    main.REINFORCE = held_out_trainer(episodes, scores, first_start)   # build_trainer makes this one
     try:
         with contextlib.suppress(ReachedThreshold), contextlib.redirect_stdout(io.StringIO()):
             main.run(config)
@@ -75,14 +79,16 @@ def main_benchmark(argv):
     parser = argparse.ArgumentParser()
     parser.add_argument('--every', type=int, default=10_000)
     parser.add_argument('--episodes', type=int, default=1000)
+    parser.add_argument('--starts', type=int, default=HELDOUT_SEED, help="the first start's seed")
     args, extra = parser.parse_known_args(rest)
     threshold = main.reward_threshold(main.parse_flags(extra)['ENV_ID'])
-    print(f"seed | env steps to the first held-out mean >= {threshold:g} ({args.episodes} starts, "
+    print(f"seed | env steps to the first held-out mean >= {threshold:g} ({args.episodes} starts "
+          f"from seed {args.starts:,}, "
           f"checked every {args.every:,}) | held-out mean there +- standard error | "
           f"the run's own evaluation there | the run's first evaluation >= {threshold:g}, if sooner")
     firsts = []
     for seed in seeds:
-        scores = first_crossing(seed, args.every, args.episodes, extra)
+        scores = first_crossing(seed, args.every, args.episodes, extra, args.starts)
         last = scores[-1]
         reached = last['heldout'] >= threshold
         lucky = next(s['env_steps'] for s in scores if s['validation'] >= threshold or s is last)

@@ -5,12 +5,13 @@ every 10,000 env steps.
 
     python3 -m venv .venv-peers && .venv-peers/bin/pip install -r benchmarks/requirements-peers.txt
     .venv-peers/bin/python benchmarks/peers.py [--seeds 0,1,2] [--algos dqn,ppo,a2c,trpo]
-                                               [--every 10000] [--budget-scale 1.0]
+                                               [--every 10000] [--budget-scale 1.0] [--threads 2]
 
 For each agent and seed: the env steps and seconds of training (evaluations not counted) to the
 first held-out greedy mean of -110 or better, and the held-out mean at the zoo's budget (DQN
 120k env steps, TRPO 100k, PPO and A2C 1M). Its packages are in a venv of its own, never in the
-project's: the tests do not need them. --budget-scale shrinks every budget (a quick check).
+project's: the tests do not need them. --budget-scale shrinks every budget (a quick check);
+--threads sets PyTorch's threads (1, with `taskset -c 1`: one core, beside other work on the other).
 """
 import argparse
 import os
@@ -32,7 +33,7 @@ THRESHOLD = -110.0
 ZOO = {
     'dqn': {'n_timesteps': 120_000, 'n_envs': 1, 'normalize': False,
             'kwargs': dict(learning_rate=4e-3, batch_size=128, buffer_size=10_000,
-                           learning_starts=1000, gamma=0.98, target_update_interval=5000,
+                           learning_starts=1000, gamma=0.98, target_update_interval=600,
                            train_freq=16, gradient_steps=8, exploration_fraction=0.2,
                            exploration_final_eps=0.07, policy_kwargs=dict(net_arch=[256, 256]))},
     'ppo': {'n_timesteps': 1_000_000, 'n_envs': 16, 'normalize': True,
@@ -110,9 +111,10 @@ def main():
     parser.add_argument('--algos', default='dqn,ppo,a2c,trpo')
     parser.add_argument('--every', type=int, default=10_000)
     parser.add_argument('--budget-scale', type=float, default=1.0)
+    parser.add_argument('--threads', type=int, default=2)
     args = parser.parse_args()
     import torch
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     seeds = [int(s) for s in args.seeds.split(',')]
     print("| agent | seed | env steps to the first held-out mean >= -110 | seconds of training "
           "there | held-out mean at the zoo's budget |")

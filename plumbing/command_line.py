@@ -17,7 +17,8 @@ from plumbing.errors import UsageError
 
 # Flags whose default is None, with the type of the value they take otherwise
 OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': float,
-                  'UPDATE_STEPS': int, 'MAX_LAG': int, 'LOG_PATH': str, 'CURVE_PATH': str}
+                  'UPDATE_STEPS': int, 'MAX_LAG': int, 'MAX_GRAD_NORM': float,
+                  'LR_HALF_LIFE': float, 'LOG_PATH': str, 'CURVE_PATH': str}
 RENDER_MODES = (None, 'human')
 POLICIES = ('mlp', 'lstm', 'cnn')
 DEVICES = ('auto', 'cpu', 'cuda', 'mps')
@@ -170,10 +171,15 @@ def check_config(config, search_space):
             f"POLICY_AVERAGE={config['POLICY_AVERAGE']}: must be in (0, 1]")
     for name in ('LEARNING_RATE', 'VALUE_LEARNING_RATE', 'RETURN_SCALE'):
         require(config[name] > 0, f"{name}={config[name]}: must be > 0")
-    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'ACTION_REPEAT', 'EVAL_EPISODES',
+    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'ACTION_REPEAT', 'EVAL_EPISODES', 'VALUE_UPDATES',
                  'CONFIRM_EPISODES', 'EVAL_INTERVAL', 'HIDDEN_DIM', 'TRAINING_EPISODES',
                  'MAX_ENV_STEPS', 'FINETUNE_TRIALS', 'FINETUNE_STEPS', 'FINETUNE_SEEDS'):
         require(config[name] >= 1, f"{name}={config[name]}: must be at least 1")
+    require(config['MAX_GRAD_NORM'] is None or config['MAX_GRAD_NORM'] > 0,
+            f"MAX_GRAD_NORM={config['MAX_GRAD_NORM']}: must be > 0, or None (no clipping)")
+    require(config['LR_HALF_LIFE'] is None or config['LR_HALF_LIFE'] > 0,
+            f"LR_HALF_LIFE={config['LR_HALF_LIFE']}: must be > 0 env steps, or None (a constant rate)")
+    require(0 <= config['ADAM_BETA1'] < 1, f"ADAM_BETA1={config['ADAM_BETA1']}: must be in [0, 1)")
     require(config['ENTROPY_COEF'] >= 0, f"ENTROPY_COEF={config['ENTROPY_COEF']}: must be >= 0")
     require(config['MAX_TRAIN_SECONDS'] > 0, f"MAX_TRAIN_SECONDS={config['MAX_TRAIN_SECONDS']}: must be > 0")
     require(config['TRAIN_TIME_LIMIT'] is None or config['TRAIN_TIME_LIMIT'] >= 1,

@@ -11,11 +11,13 @@ import re
 import time
 import warnings
 
+import gymnasium as gym
 import optuna
 import optuna.storages.journal
 from optuna.trial import TrialState
 
-from plumbing.command_line import format_flags, hide_password
+from plumbing.command_line import VALIDATION_SEEDS, format_flags, hide_password
+from plumbing.envs import reward_threshold
 from plumbing.errors import TrainingDiverged, UsageError
 from plumbing.files import atomic_write
 from plumbing.progress import Progress
@@ -27,13 +29,13 @@ class StudyFull(Exception):
 
 
 def make_pruner(config):
-    """The pruner stops a trial whose evaluation is below the median of the earlier trials'
-    evaluations at the same step. Median rather than successive halving: every trial has the
-    same budget and reports at the same steps, which is what the median rule compares, and it
-    needs no resource schedule. No pruning before 5 trials have finished (a median of fewer is
-    noise), nor in the first third of a trial's first seed (early evaluations are all -200)."""
-    return optuna.pruners.MedianPruner(n_startup_trials=5,
-                                       n_warmup_steps=int(config['FINETUNE_STEPS'] * (1 / 3)))
+    """The pruner stops a trial whose points still to go to the threshold (FirstThreshold) are
+    more than the median of the completed trials' at the same step. Median rather than
+    successive halving: every trial reports at the same steps, which is what the median rule
+    compares, and it needs no resource schedule. No pruning before 5 trials have completed (a
+    median of fewer is noise), nor in a trial's first FINETUNE_STEPS / 20 env steps (where every
+    policy still scores -200)."""
+    return optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=config['FINETUNE_STEPS'] // 20)
 
 
 def open_study(config, pruner, search_space):
@@ -48,9 +50,9 @@ def open_study(config, pruner, search_space):
             if config['STUDY_NAME'] in names:     # loaded, not created again: create_study would
                 study = optuna.load_study(study_name=config['STUDY_NAME'], storage=backend,
                                           pruner=pruner)    # append an entry to the journal
-            else:
+            else:        # fewest env steps to the threshold (Optimizer.objective)
                 study = optuna.create_study(study_name=config['STUDY_NAME'], storage=backend,
-                                            direction='maximize', load_if_exists=True, pruner=pruner)
+                                            direction='minimize', load_if_exists=True, pruner=pruner)
             trials = study.trials
             break
         except Exception as e:    # a storage that is not one is the user's input, not our bug
@@ -61,6 +63,10 @@ def open_study(config, pruner, search_space):
                 raise UsageError(f"STORAGE={hide_password(storage)}: cannot open the study "
                                  f"({error})") from None
             time.sleep(1)
+    if study.direction != optuna.study.StudyDirection.MINIMIZE:
+        raise UsageError(f"STUDY_NAME={config['STUDY_NAME']}: the study of that name in STORAGE="
+                         f"{hide_password(storage)} maximizes a score (the greedy mean return of an "
+                         "older objective); choose another STUDY_NAME or STORAGE")
     if not trials and in_search_space(config, search_space):
         study.enqueue_trial({name: config[name] for name in search_space},
                             user_attrs={'the flags as given': True}, skip_if_exists=True)
@@ -112,7 +118,7 @@ def run_until_full(study, objective, n_trials, config):
         if lines is not None:
             progress.print(lines)
             best = best_trial(study)
-            progress.update(len(finished_trials(study)), **({'best': f"{best.value:.1f}"} if best else {}))
+            progress.update(len(finished_trials(study)), **({'best': f"{best.value:,.0f}"} if best else {}))
     with Progress(n_trials, finished_at_start, quiet=False, unit='trial') as progress:
         while True:
             rerun_lost_trials(study, config['HEARTBEAT_SECONDS'])
@@ -128,30 +134,85 @@ def run_until_full(study, objective, n_trials, config):
           + (f"; trials {running} are still running in other workers" if running else ""))
 
 
-def report_evaluation(trial, seed_index, record, config):
-    """Hands a trial's evaluation (record) to the pruner, which stops the trial if it is behind,
-    and beats the trial's heartbeat (see rerun_lost_trials). Its step is the env steps after the
-    trial's earlier seeds' FINETUNE_STEPS, rounded down to EVAL_INTERVAL so that trials of all
-    batch sizes compare at one step. A trial's last evaluation can share its step with the one
-    before it: Optuna keeps the first value and warns of the second, as it should here."""
+class FirstThreshold:
+    """The study's measure of one training seed of a trial: the env steps until the averaged policy
+    first scores the env's threshold (-110) on the study's fixed validation starts (fixed_starts),
+    checked at each evaluation of the run. score(): that greedy mean, in full (no giving up: how
+    far a policy still is counts too). At each check it hands the pruner the points still to go
+    (0 once there) and beats the trial's heartbeat (see rerun_lost_trials)."""
+
+    def __init__(self, trial, seed_index, config, score):
+        self.trial, self.seed_index, self.config, self.score = trial, seed_index, config, score
+        self.threshold = reward_threshold(config['ENV_ID'])
+        self.first, self.to_go = None, float('inf')   # env steps at the first crossing; points
+
+    def on_evaluation(self, record):
+        if self.first is None:
+            self.to_go = min(self.to_go, max(0.0, self.threshold - self.score()))
+            if self.to_go == 0:
+                self.first = record['env_steps']
+        report_evaluation(self.trial, self.seed_index, self.to_go, record['env_steps'], self.config)
+
+    def steps(self):
+        """The env steps to the first crossing; where there was none in FINETUNE_STEPS, censored:
+        FINETUNE_STEPS * (1 + to_go / span), span the points from a policy that never reaches the
+        goal (-200 on MountainCar-v0) to the threshold, so that nearer is better, never better
+        than a crossing."""
+        budget = self.config['FINETUNE_STEPS']
+        if self.first is not None:
+            return self.first
+        span = self.threshold + gym.spec(self.config['ENV_ID']).max_episode_steps
+        return budget * (1 + min(self.to_go / span, 1.0))
+
+
+def fixed_starts(config):
+    """The study's validation starts, the same for every trial and check: the last
+    CONFIRM_EPISODES seeds of the validation range (a run's own evaluations draw from its start)."""
+    n = config['CONFIRM_EPISODES']
+    return config['VALIDATION_SEED'] + VALIDATION_SEEDS - n, n
+
+
+def record_seeds(trial, steps, ends, config):
+    """Writes on the trial each seed's env steps to the threshold (steps) and how its run ended
+    (ends: its env steps, whether it stopped at a confirmed STOP_RETURN, and where it did not,
+    its last policy's score on the fixed starts). A seed that neither stopped nor ends at
+    STOP_RETURN or better is unsolved; a trial with one is infeasible, to the sampler (a
+    constraint) and to best_trial: it cannot win."""
+    trial.set_user_attr('steps', steps)
+    trial.set_user_attr('ends', ends)
+    stop = config['STOP_RETURN']
+    unsolved = 0 if stop is None else sum(not e['stopped'] and e['score'] < stop for e in ends)
+    trial.set_user_attr('unsolved_seeds', unsolved)
+    trial.set_constraint('unsolved_seeds', unsolved)
+
+
+def report_evaluation(trial, seed_index, value, env_steps, config):
+    """Hands a trial's value at env_steps of its seed seed_index to the pruner, which stops the
+    trial if it is behind, and beats the trial's heartbeat (see rerun_lost_trials). Its step is
+    the env steps after the trial's earlier seeds' FINETUNE_STEPS, rounded down to EVAL_INTERVAL
+    so that trials of all batch sizes compare at one step. A trial's last evaluation can share its
+    step with the one before it: Optuna keeps the first value and warns of the second, as it
+    should here."""
     interval = config['EVAL_INTERVAL']
-    step = seed_index * config['FINETUNE_STEPS'] + record['env_steps'] // interval * interval
+    step = seed_index * config['FINETUNE_STEPS'] + env_steps // interval * interval
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
-        trial.report(record['mean'], step)
+        trial.report(value, step)
     trial.set_user_attr('heartbeat', time.time())
     if trial.should_prune():
         raise optuna.TrialPruned(f"pruned at step {step:,}")
 
 
 def best_completed_trial(study, config):
-    """The study's best trial, said in a line; refuses a study whose trials all failed or were
-    pruned."""
+    """The study's best trial (best_trial), said in a line; refuses a study whose trials all
+    failed or were pruned."""
     best = best_trial(study)
     if best is None:
         raise UsageError(f"STORAGE={config['STORAGE']}: no trial of study "
                          f"'{config['STUDY_NAME']}' completed (all pruned or failed)")
-    print(f"Best trial {best.number}: greedy mean return {best.value:.1f}; " + format_flags(best.params))
+    caveat = ('' if best.user_attrs.get('unsolved_seeds', 0) == 0 else
+              " (no trial went on to STOP_RETURN on every seed in FINETUNE_STEPS: the best of all)")
+    print(f"Best trial {best.number}: {outcome(best)}{caveat}; " + format_flags(best.params))
     return best
 
 
@@ -212,26 +273,36 @@ def trial_lines(study, trial, n_trials, started, finished_at_start):
     None for a trial that started past the budget (it did nothing)."""
     if trial.user_attrs.get('failure') == StudyFull.reason:
         return None
-    if trial.state == TrialState.COMPLETE:
-        outcome = f"greedy mean return {trial.value:.1f}"
-    elif trial.state == TrialState.PRUNED:
-        outcome = f"pruned at step {max(trial.intermediate_values, default=0):,}"
-    else:
-        outcome = f"FAILED ({trial.user_attrs.get('failure', 'an error')})"
     finished = len(finished_trials(study))
     trials_per_minute = (finished - finished_at_start) / max(time.time() - started, 1) * 60
     best = best_trial(study)
     label = ' (the flags as given)' if trial.user_attrs.get('the flags as given') else ''
-    return (f"Trial {trial.number}{label}: {outcome} | {format_flags(trial.params)}\n"
+    return (f"Trial {trial.number}{label}: {outcome(trial)} | {format_flags(trial.params)}\n"
             f"  {finished} of {n_trials} trials done"
-            + (f", best {best.value:.1f} (trial {best.number})" if best else "")
+            + (f", best {best.value:,.0f} env steps (trial {best.number})" if best else "")
             + (f", {trials_per_minute:.2f} trials/min, about "
                f"{(n_trials - finished) / trials_per_minute:.0f} min left" if trials_per_minute > 0 else ""))
 
 
+def outcome(trial):
+    """What a finished trial found, in a few words."""
+    if trial.state == TrialState.PRUNED:
+        return f"pruned at step {max(trial.intermediate_values, default=0):,}"
+    if trial.state != TrialState.COMPLETE:
+        return f"FAILED ({trial.user_attrs.get('failure', 'an error')})"
+    said = [f"stopped at {e['env_steps']:,}" if e['stopped'] else f"{e['score']:.1f} at {e['env_steps']:,}"
+            for e in trial.user_attrs.get('ends', [])]
+    return (f"{trial.value:,.0f} env steps to the threshold (mean of "
+            f"{', '.join(f'{s:,.0f}' for s in trial.user_attrs.get('steps', []))}); "
+            f"ends: {', '.join(said)}")
+
+
 def best_trial(study):
+    """The completed trial with the fewest env steps to the threshold among those that went on to
+    STOP_RETURN on every seed (record_seeds); where none did, among all completed ones."""
     complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
-    return max(complete, key=lambda t: t.value) if complete else None
+    solved = [t for t in complete if t.user_attrs.get('unsolved_seeds', 0) == 0]
+    return min(solved or complete, key=lambda t: t.value) if complete else None
 
 
 def save_study_plots(study, config):

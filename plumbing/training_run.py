@@ -104,7 +104,7 @@ class TrainingRun:
         trainer = self.trainer
         self.next_evaluation = self.next_evaluation_step()
         record = {'episode': trainer.episode, 'env_steps': trainer.env_steps,
-                  'seconds': self.seconds, 'updates': trainer.updates, **result}
+                  'seconds': self.seconds, 'updates': trainer.updates, **result, 'solved': solved}
         trainer.history.append(record)
         if self.on_evaluation is not None:
             self.on_evaluation(record)

@@ -1,4 +1,5 @@
 """The math: returns against the formula, and the loss's gradient against an exact policy gradient."""
+import copy
 import itertools
 
 import numpy as np
@@ -327,3 +328,60 @@ def test_the_evaluated_policy_is_a_running_average_of_the_trained_one(tiny, w):
         # avg <- avg + w * (theta - avg)
         torch.testing.assert_close(flat(trainer.average_policy), before + w * (theta - before))
     assert not torch.equal(theta, before)
+
+
+@pytest.mark.parametrize('k', [1, 3])
+def test_value_updates_are_that_many_adam_steps_of_the_fit_on_one_batch(tiny, k):
+    """VALUE_UPDATES=k: the value network takes k Adam steps on the least-squares loss of the
+    batch's returns, the first from the gradient the update computes, the others afresh."""
+    flags = [*tiny, f'VALUE_UPDATES={k}', 'BOOTSTRAP_CUT=False']
+    trainer = main.build_trainer(main.parse_flags(flags), torch.device('cpu'))
+    rng = np.random.default_rng(0)
+    episodes = [episode(40, True, rng), episode(60, False, rng)]
+    twin = copy.deepcopy(trainer.value_network)
+    adam = torch.optim.Adam(twin.parameters(), lr=trainer.config['VALUE_LEARNING_RATE'])
+    states = torch.from_numpy(np.concatenate([e.observations for e in episodes]))
+    returns = torch.from_numpy(np.concatenate([main.compute_discounted_rewards(
+        e.rewards.tolist(), trainer.gamma) for e in episodes])) / trainer.config['RETURN_SCALE']
+    for _ in range(k):            # (V(s_t) - G_t / RETURN_SCALE)^2, averaged, k times
+        adam.zero_grad()
+        ((twin(states) - returns) ** 2).mean().backward()
+        adam.step()
+    trainer.update_policy(episodes)
+    for got, want in zip(trainer.value_network.parameters(), twin.parameters()):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize('max_norm', [None, 0.01])
+def test_max_grad_norm_caps_the_policy_gradient_that_adam_steps_on(tiny, monkeypatch, max_norm):
+    trainer = main.build_trainer(main.parse_flags([*tiny, f'MAX_GRAD_NORM={max_norm}',
+                                                   'ADAM_BETA1=0.5']), torch.device('cpu'))
+    assert trainer.optimizer.param_groups[0]['betas'] == (0.5, 0.999)
+    assert trainer.value_optimizer.param_groups[0]['betas'] == (0.5, 0.999)
+    norms, step = [], trainer.optimizer.step
+
+    def spy():
+        grads = [p.grad.flatten() for p in trainer.policy_network.parameters()]
+        norms.append(torch.cat(grads).norm().item())
+        step()
+    monkeypatch.setattr(trainer.optimizer, 'step', spy)
+    rng = np.random.default_rng(0)
+    trainer.update_policy([episode(40, True, rng), episode(60, False, rng)])
+    if max_norm is None:
+        assert norms[0] > 0.01                  # the unclipped gradient of this batch
+    else:
+        assert norms[0] == pytest.approx(0.01, rel=1e-4)
+
+
+def test_the_policy_learning_rate_halves_every_lr_half_life_env_steps(tiny, monkeypatch):
+    flags = [*tiny, 'LR_HALF_LIFE=1000', 'LEARNING_RATE=0.004', 'VALUE_LEARNING_RATE=0.001']
+    trainer = main.build_trainer(main.parse_flags(flags), torch.device('cpu'))
+    used, step = [], trainer.optimizer.step
+    monkeypatch.setattr(trainer.optimizer, 'step',
+                        lambda: (used.append(trainer.optimizer.param_groups[0]['lr']), step()))
+    rng = np.random.default_rng(0)
+    for env_steps in (0, 1000, 3000):
+        trainer.env_steps = env_steps
+        trainer.update_policy([episode(40, True, rng), episode(60, False, rng)])
+    assert used == pytest.approx([0.004, 0.002, 0.0005])      # LEARNING_RATE * 2^(-steps / 1000)
+    assert trainer.value_optimizer.param_groups[0]['lr'] == 0.001   # the baseline's stays

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import main
+from plumbing import study as studies
 from plumbing.study import counted_trials, in_search_space, make_storage
 from plumbing.study import open_study as open_study_in
 from conftest import ROOT, run_main
@@ -57,7 +58,7 @@ def test_a_tiny_study_end_to_end_then_continued_then_loaded(tiny, tmp_path):
     params = main.load_params(str(tmp_path / 'params.pkl'), main.parse_flags([]))
     assert set(params) == set(main.Optimizer.SEARCH_SPACE)
     assert isinstance(params['NUM_ENVS'], int) and isinstance(params['LEARNING_RATE'], float)
-    best = load_study(tmp_path / 'study.log').best_trial
+    best = studies.best_trial(load_study(tmp_path / 'study.log'))
     assert params == best.params
     for kind in ('history', 'importances'):
         image = imageio.imread(tmp_path / f'reinforce-{kind}.png')
@@ -234,6 +235,74 @@ def test_finetune_then_train_uses_the_best_flags(tiny, tmp_path):
     result = run_main(args, tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'Training with the tuned flags from the study just run' in result.stdout
-    best = load_study(tmp_path / 'study.log').best_trial.params
+    best = studies.best_trial(load_study(tmp_path / 'study.log')).params
     saved = torch.load(tmp_path / 'model' / 'model.pth', weights_only=True)['config']
     assert all(saved[name] == value for name, value in best.items())
+
+
+def test_the_measure_is_the_env_steps_to_the_first_crossing_censored_by_the_distance_left(tiny):
+    config = main.parse_flags([*tiny, 'FINETUNE_STEPS=40000', 'EVAL_INTERVAL=10000'])
+    study = optuna.create_study(direction='minimize')
+
+    def race(scores):
+        trial = study.ask()
+        first = studies.FirstThreshold(trial, 0, config, iter(scores).__next__)
+        for k, _ in enumerate(scores):
+            first.on_evaluation({'env_steps': 10_000 * (k + 1) + 37})
+        return first, study._storage.get_trial(trial._trial_id).intermediate_values
+    crossed, reported = race([-200.0, -150.0, -108.0, -120.0])
+    assert crossed.steps() == 30_037                    # the first at -110 or better
+    assert reported == {10_000: 90.0, 20_000: 40.0, 30_000: 0.0, 40_000: 0.0}   # points to go
+    # never there: the budget and a share of it for the closest it came, 10 of the 90 points
+    # from -200 to -110
+    short, _ = race([-200.0, -120.0, -130.0, -125.0])
+    assert short.steps() == pytest.approx(40_000 * (1 + 10 / 90))
+    never, _ = race([-200.0] * 4)
+    assert never.steps() == 80_000
+
+
+def test_the_fixed_starts_are_validation_seeds_no_run_evaluates_or_tests_on(tiny):
+    config = main.parse_flags(tiny)
+    first, n = studies.fixed_starts(config)
+    assert n == config['CONFIRM_EPISODES']
+    assert config['VALIDATION_SEED'] + 100_000 <= first       # past a run's own evaluations
+    assert first + n <= config['TEST_SEED']                    # before the test seeds
+    policy = main.build_networks(config, main.make_env(config['ENV_ID']), 'cpu')[0]
+    want = main.evaluate_policy(policy, config['ENV_ID'], n, first, 'cpu')['mean']
+    assert main.Optimizer(config, 'cpu').score(policy) == want     # in full, on those starts
+
+
+def test_a_trial_whose_seeds_did_not_all_stop_cannot_win(tiny, tmp_path):
+    config = main.parse_flags([*tiny, 'STOP_RETURN=-100', f'STORAGE={tmp_path}/study.log'])
+    study = optuna.create_study(direction='minimize')
+
+    def finished(steps, stops):     # a stop's env steps, or the score of a run that did not stop
+        trial = study.ask()
+        ends = [{'env_steps': stop, 'stopped': True, 'score': None} if stop > 0 else
+                {'env_steps': 600_000, 'stopped': False, 'score': stop} for stop in stops]
+        studies.record_seeds(trial, steps, ends, config)
+        study.tell(trial, sum(steps) / len(steps))
+        return trial.number
+    fast_but_unsolved = finished([50_000, 60_000], [400_000, -100.5])
+    solved = finished([90_000, 100_000], [300_000, -99.9])
+    assert studies.best_trial(study).number == solved
+    # the constraint, for the sampler: feasible where <= 0
+    assert study.trials[fast_but_unsolved].system_attrs['constraints:unsolved_seeds'] == 1.0
+    assert study.trials[solved].system_attrs['constraints:unsolved_seeds'] == 0.0
+    # where no trial is feasible, the best of all, and the line says so
+    study = optuna.create_study(direction='minimize')
+    fast_but_unsolved, _ = finished([50_000], [-105.0]), finished([90_000], [-101.0])
+    assert studies.best_trial(study).number == fast_but_unsolved
+
+
+def test_a_study_of_the_older_objective_is_refused_untouched(tmp_path):
+    storage = tmp_path / 'study.log'
+    optuna.create_study(study_name='reinforce', storage=make_storage(str(storage)), direction='maximize')
+    journal = storage.read_bytes()
+    result = run_main(['FINETUNE=True', 'TRAIN=False', f'STORAGE={storage}'], tmp_path)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        f"main.py: error: STUDY_NAME=reinforce: the study of that name in STORAGE={storage} "
+        "maximizes a score (the greedy mean return of an older objective); choose another "
+        "STUDY_NAME or STORAGE"]
+    assert storage.read_bytes() == journal
