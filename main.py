@@ -29,12 +29,12 @@ import torch.optim as optim
 from torch.distributions import Categorical, Independent, Normal
 
 # What a real run needs besides the article: plumbing/__init__.py says which module holds what.
-from plumbing import checkpoints, command_line, files, preflight, progress, training_log
+from plumbing import checkpoints, command_line, errors, files, preflight, progress, training_log
 from plumbing import study as studies
 from plumbing.cpu import choose_device, onednn, torch_threads
 from plumbing.envs import action_dim, gym_make, make_envs, observed, reward_threshold, wrapper
 from plumbing.episodes import EpisodeRecorder, chunks, recent_steps
-from plumbing.errors import Interrupted, TrainingDiverged, UsageError, check_finite
+from plumbing.errors import check_finite
 from plumbing.training_run import TrainingRun
 
 
@@ -520,9 +520,8 @@ class REINFORCE:
         return self.history
 
     def confirm(self, result):
-        """The stop rule's check of an evaluation at STOP_RETURN or above: CONFIRM_EPISODES more
-        on fresh validation seeds, as the best of many noisy evaluations overstates the policy
-        (100 greedy returns have a standard error of about 1.1; 1,000, about 0.35). None: below."""
+        """The stop rule's check of an evaluation at STOP_RETURN or above: CONFIRM_EPISODES more on
+        fresh validation seeds (the best of many noisy evaluations overstates the policy). None: below."""
         stop = self.config['STOP_RETURN']
         if stop is None or result['mean'] < stop:
             return None
@@ -534,10 +533,9 @@ class REINFORCE:
         n_episodes = n_episodes or self.config['EVAL_EPISODES']
         first_seed = self.config['VALIDATION_SEED'] + self.validation_episodes
         self.validation_episodes += n_episodes
-        if not self.config['EVAL_GIVE_UP']:
-            pass_mark = None
-        return evaluate_policy(self.average_policy, self.config['ENV_ID'], n_episodes,
-                               first_seed, self.device, pass_mark, vector=self.config['VECTOR_ENV'])
+        return evaluate_policy(self.average_policy, self.config['ENV_ID'], n_episodes, first_seed,
+                               self.device, pass_mark if self.config['EVAL_GIVE_UP'] else None,
+                               vector=self.config['VECTOR_ENV'])
 
     def collect_episodes(self, n_episodes, max_steps=None, max_env_steps=float('inf')):
         """Steps all envs in lockstep until n_episodes have finished (or fewer holding max_steps env
@@ -600,8 +598,7 @@ class REINFORCE:
             e.rewards.tolist(), self.gamma, end) for e, end in zip(episodes, ends)]))
         observations, actions, returns = (x.to(self.device) for x in (observations, actions, returns))
         self.optimizer.zero_grad()
-        self.value_optimizer.zero_grad()
-        # ADDED: the baseline b(s_t) (and its gradient), then A_t = G_t - b(s_t), standardised
+        # ADDED: the baseline b(s_t) (and V's fit to these G_t), then A_t = G_t - b(s_t), standardised
         lengths = [len(e.rewards) for e in episodes]
         baseline, value_loss = self.fit_baseline(observations, returns, lengths)
         advantages = compute_advantages(returns, baseline, config['NORMALIZE_ADVANTAGES'])
@@ -624,21 +621,16 @@ class REINFORCE:
             entropy += chunk_entropy.item() * weight
             loss += policy_loss.item() * weight
         # REINFORCE: theta <- theta - lr * Adam(grad loss), a step up the estimated gradient.
-        # ADDED: lr = LEARNING_RATE * 2^(-env steps / LR_HALF_LIFE): late, big steps shake it loose
+        # ADDED: lr = LEARNING_RATE * 2^(-env steps / LR_HALF_LIFE); late, big steps shake it loose
         if config['LR_HALF_LIFE'] is not None:
-            self.optimizer.param_groups[0]['lr'] = config['LEARNING_RATE'] * 0.5 ** (self.env_steps / config['LR_HALF_LIFE'])
+            halvings = self.env_steps / config['LR_HALF_LIFE']
+            self.optimizer.param_groups[0]['lr'] = config['LEARNING_RATE'] * 0.5 ** halvings
         check_finite('policy loss', loss, self.env_steps)
         if config['MAX_GRAD_NORM'] is not None:   # ADDED: a step no longer than MAX_GRAD_NORM
             nn.utils.clip_grad_norm_(self.policy_network.parameters(), config['MAX_GRAD_NORM'])
         self.optimizer.step()
-        # ADDED: the average policy follows the trained one; the baseline takes its own step
+        # ADDED: the average policy follows the trained one
         average_into(self.average_policy, self.policy_network, config['POLICY_AVERAGE'])
-        if config['BASELINE']:
-            self.value_optimizer.step()
-            for _ in range(config['VALUE_UPDATES'] - 1):   # more steps of the fit on this batch
-                self.value_optimizer.zero_grad()
-                self.fit_baseline(observations, returns, lengths)
-                self.value_optimizer.step()
         # The lag: how many updates older than this one the policy was that began each episode.
         lag = np.mean([self.updates - e.sampled_by[0] for e in episodes])
         self.updates += 1
@@ -646,19 +638,23 @@ class REINFORCE:
                 'explained_variance': training_log.explained_variance(returns, baseline, config['BASELINE'])}
 
     def fit_baseline(self, observations, returns, lengths):
-        """b(s_t) = V(s_t) * RETURN_SCALE for every step (zero without a baseline), and the
-        gradient of the least-squares loss mean_t (V(s_t) - G_t / RETURN_SCALE)^2, and that loss."""
-        baseline, total_loss = torch.zeros_like(returns), float('nan')
-        if self.config['BASELINE']:
-            total_loss = 0.0
+        """b(s_t) = V(s_t) * RETURN_SCALE for every step (zero without a baseline), from V before
+        this batch; then VALUE_UPDATES Adam steps of V on the least-squares loss of the batch,
+        mean_t (V(s_t) - G_t / RETURN_SCALE)^2. Returns b and the loss before the first step."""
+        baseline, losses = torch.zeros_like(returns), []
+        for _ in range(self.config['VALUE_UPDATES'] if self.config['BASELINE'] else 0):
+            self.value_optimizer.zero_grad()
+            losses.append(0.0)
             for chunk, _, weight in chunks(lengths, self.device):
                 value = self.value_network(observations[chunk])
                 value_loss = ((value - returns[chunk] / self.config['RETURN_SCALE']) ** 2).mean()
                 check_finite('value loss', value_loss.item(), self.env_steps)
                 (value_loss * weight).backward()
-                baseline[chunk] = value.detach() * self.config['RETURN_SCALE']
-                total_loss += value_loss.item() * weight
-        return baseline, total_loss
+                losses[-1] += value_loss.item() * weight
+                if len(losses) == 1:        # the first pass: V as it was before this batch
+                    baseline[chunk] = value.detach() * self.config['RETURN_SCALE']
+            self.value_optimizer.step()
+        return baseline, losses[0] if losses else float('nan')
 
     def save_checkpoint(self, path):
         """The whole state of the run, written whole (plumbing/checkpoints.py)."""
@@ -734,13 +730,10 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
 class Optimizer:
     """4.4: the article's Optuna wrapper (not a torch optimizer: REINFORCE builds its own Adam).
     The article reused one network for every trial and kept its study in memory; here every
-    trial trains fresh networks, and the study lives in STORAGE, which a rerun continues and any
-    number of workers share. A trial's score is what a user waits for (the article's was the
-    mean training reward): the env steps until the averaged policy first scores the threshold
-    (-110) on fixed validation starts, checked every 10,000, the mean over FINETUNE_SEEDS
-    training seeds (a mean, not a median: a seed that is slow counts); and it wins only where
-    every seed's run goes on to STOP_RETURN within FINETUNE_STEPS: stops there, confirmed, or
-    ends with a policy that scores it on the fixed starts (as many episodes as a confirmation)."""
+    trial trains fresh networks, and the study lives in STORAGE, shared by any number of workers.
+    A trial's score is what a user waits for (the article's: the mean training reward): the env
+    steps until the averaged policy first scores -110 on fixed validation starts, the mean over
+    FINETUNE_SEEDS training seeds; it wins only where every seed goes on to STOP_RETURN."""
 
     # (low, high): drawn on a log scale; a list: the values to try. Every default lies inside.
     SEARCH_SPACE = {
@@ -769,13 +762,12 @@ class Optimizer:
     def objective(self, trial):
         # The sampler's random draws depend on SEED and the trial's number only: workers started
         # together draw different flags, and a study with one worker is the same on every rerun.
-        trial.study.sampler = optuna.samplers.TPESampler(seed=self.config['SEED'] * 100_000
-                                                         + trial.number)
+        trial.study.sampler = optuna.samplers.TPESampler(seed=self.config['SEED'] * 100_000 + trial.number)
         studies.refuse_past_the_budget(trial, self.config['FINETUNE_TRIALS'])
         # Each seed trains until its stop rule confirms STOP_RETURN or FINETUNE_STEPS are spent
         # (the article: 100 episodes, which shrink from thousands of steps to ~110).
         config = {**self.config, **self.suggest_flags(trial), 'EVAL_INTERVAL': self.CHECK_EVERY}
-        steps, ends = [], []
+        seeds = []
         for k in range(config['FINETUNE_SEEDS']):
             trainer = build_trainer({**config, 'SEED': config['FINETUNE_SEED'] + k}, self.device)
             race = studies.FirstThreshold(trial, k, config, lambda: self.score(trainer.average_policy))
@@ -783,13 +775,8 @@ class Optimizer:
                 trainer.train(config['TRAINING_EPISODES'], config['FINETUNE_STEPS'],
                               config['MAX_TRAIN_SECONDS'], save_model=False, quiet=True,
                               on_evaluation=race.on_evaluation)
-            steps.append(race.steps())
-            # where it went on to STOP_RETURN: stopped, or its policy scores it on the fixed starts
-            stopped = trainer.history[-1]['solved']
-            ends.append({'env_steps': trainer.env_steps, 'stopped': stopped,
-                         'score': None if stopped else self.score(trainer.average_policy)})
-        studies.record_seeds(trial, steps, ends, config)
-        return float(np.mean(steps))
+            seeds.append(race.result(trainer))    # its env steps to -110, and how its run ended
+        return studies.record_seeds(trial, seeds, config)     # the mean of the seeds' env steps
 
     def score(self, policy):
         """The greedy mean return on the study's fixed validation starts, in full."""
@@ -1011,15 +998,8 @@ def main(argv=None):
     if any(a in ('-h', '--help', 'help') for a in argv):
         print(command_line.help_text(__file__, default_config(), VARIANTS))
         return 0
-    try:
-        with progress.sigterm_interrupts():   # SIGTERM (docker stop, timeout) stops it as Ctrl-C does
-            run(parse_flags(argv))
-    except (UsageError, TrainingDiverged) as e:     # bad input: 2; a diverged run: 3
-        print(f"main.py: error: {e}", file=sys.stderr)
-        return 2 if isinstance(e, UsageError) else 3
-    except KeyboardInterrupt as e:   # Ctrl-C (130) or SIGTERM (143), after saving the checkpoint
-        return e.exit_status if isinstance(e, Interrupted) else 130
-    return 0
+    with progress.sigterm_interrupts():   # SIGTERM (docker stop, timeout) stops it as Ctrl-C does
+        return errors.exit_status(lambda: run(parse_flags(argv)))   # 0; 2, 3 errors; 130, 143 signals
 
 
 # %% Run: what `python main.py` does (in a notebook: with the flags as its cells set them)

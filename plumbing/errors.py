@@ -1,5 +1,7 @@
-"""The errors that main() turns into an exit status and a one-line message, and the NaN check."""
+"""The errors that main() turns into an exit status and a one-line message (exit_status), and the
+NaN check."""
 import signal
+import sys
 
 import numpy as np
 import torch
@@ -32,6 +34,20 @@ class Interrupted(KeyboardInterrupt):
     @property
     def exit_status(self):
         return 128 + self.signum
+
+
+def exit_status(work):
+    """Runs work() and returns the process's exit status: 0 done; 2 refused input (UsageError) and
+    3 a diverged run (TrainingDiverged), each said in one line on stderr; 128 + the signal after
+    Ctrl-C (130) or SIGTERM (143), once the run saved what it had."""
+    try:
+        work()
+    except (UsageError, TrainingDiverged) as e:
+        print(f"main.py: error: {e}", file=sys.stderr)
+        return 2 if isinstance(e, UsageError) else 3
+    except KeyboardInterrupt as e:
+        return e.exit_status if isinstance(e, Interrupted) else 130
+    return 0
 
 
 def signal_name(signum):

@@ -188,6 +188,8 @@ def load_params(path, config, check_config):
         if kind not in (int, float):
             raise UsageError(f"PARAMS_PATH={path}: {name!r} is not a numeric flag (a params file "
                              "maps flag names to values; write a new one with FINETUNE=True)")
+        if value is None and name in OPTIONAL_FLAGS:
+            continue        # None: an optional flag off (no clipping, a constant rate)
         if isinstance(value, bool) or not isinstance(value, int if kind is int else (int, float)):
             raise UsageError(f"PARAMS_PATH={path}: {name}={value!r}: must be "
                              + ('an integer' if kind is int else 'a number'))
@@ -199,8 +201,9 @@ def load_params(path, config, check_config):
 
 
 def save_params_file(path, params):
-    """params as a plain dict of flag names and Python ints and floats."""
-    plain = {name: int(v) if isinstance(v, (int, np.integer)) else float(v) for name, v in params.items()}
+    """params as a plain dict of flag names and Python ints, floats and None."""
+    plain = {name: None if v is None else int(v) if isinstance(v, (int, np.integer)) else float(v)
+             for name, v in params.items()}
     atomic_write(path, lambda f: pickle.dump(plain, f))
 
 

@@ -164,6 +164,14 @@ class FirstThreshold:
         span = self.threshold + gym.spec(self.config['ENV_ID']).max_episode_steps
         return budget * (1 + min(self.to_go / span, 1.0))
 
+    def result(self, trainer):
+        """The seed's env steps to the threshold (steps()), and how its run ended: its env steps,
+        whether it stopped at a confirmed STOP_RETURN, and where it did not, its last policy's
+        score on the fixed starts (as many episodes as a confirmation: as good a verdict)."""
+        stopped = trainer.history[-1]['solved']
+        return {'steps': self.steps(), 'env_steps': trainer.env_steps, 'stopped': stopped,
+                'score': None if stopped else self.score()}
+
 
 def fixed_starts(config):
     """The study's validation starts, the same for every trial and check: the last
@@ -172,18 +180,19 @@ def fixed_starts(config):
     return config['VALIDATION_SEED'] + VALIDATION_SEEDS - n, n
 
 
-def record_seeds(trial, steps, ends, config):
-    """Writes on the trial each seed's env steps to the threshold (steps) and how its run ended
-    (ends: its env steps, whether it stopped at a confirmed STOP_RETURN, and where it did not,
-    its last policy's score on the fixed starts). A seed that neither stopped nor ends at
-    STOP_RETURN or better is unsolved; a trial with one is infeasible, to the sampler (a
-    constraint) and to best_trial: it cannot win."""
-    trial.set_user_attr('steps', steps)
-    trial.set_user_attr('ends', ends)
+def record_seeds(trial, seeds, config):
+    """Writes on the trial each seed's env steps to the threshold and how its run ended
+    (FirstThreshold.result), and returns the mean of the env steps: the trial's value. A seed
+    that neither stopped at a confirmed STOP_RETURN nor ends with a policy that scores it is
+    unsolved; a trial with one is infeasible, to the sampler (a constraint) and to best_trial:
+    it cannot win."""
+    trial.set_user_attr('steps', [seed['steps'] for seed in seeds])
+    trial.set_user_attr('ends', [{k: seed[k] for k in ('env_steps', 'stopped', 'score')} for seed in seeds])
     stop = config['STOP_RETURN']
-    unsolved = 0 if stop is None else sum(not e['stopped'] and e['score'] < stop for e in ends)
+    unsolved = 0 if stop is None else sum(not s['stopped'] and s['score'] < stop for s in seeds)
     trial.set_user_attr('unsolved_seeds', unsolved)
     trial.set_constraint('unsolved_seeds', unsolved)
+    return float(sum(seed['steps'] for seed in seeds) / len(seeds))
 
 
 def report_evaluation(trial, seed_index, value, env_steps, config):

@@ -7,6 +7,7 @@ import sys
 import pytest
 
 import main
+from plumbing.errors import UsageError
 from plumbing.command_line import flag_comments
 from conftest import ROOT, run_main
 
@@ -51,7 +52,7 @@ def test_values_are_typed_by_the_default():
     ('ACTION_REPEAT=0', 'ACTION_REPEAT=0: must be at least 1'),
 ])
 def test_bad_flags_are_refused(arg, words):
-    with pytest.raises(main.UsageError, match=None) as error:
+    with pytest.raises(UsageError, match=None) as error:
         main.parse_flags([arg])
     assert words in str(error.value)
 
@@ -79,7 +80,7 @@ def test_unavailable_device_is_refused():
     import torch
     if torch.cuda.is_available():
         pytest.skip('this machine has CUDA')
-    with pytest.raises(main.UsageError, match='DEVICE=cuda'):
+    with pytest.raises(UsageError, match='DEVICE=cuda'):
         main.choose_device('cuda')
     assert main.choose_device('auto')[0].type == 'cpu'
 
@@ -101,7 +102,7 @@ def test_readme_flag_table_matches_the_flags():
     (['TEST_SEED=1500000'], 'VALIDATION_SEED=1000000 and TEST_SEED=1500000'),
 ])
 def test_overlapping_seed_ranges_are_refused(flags, names):
-    with pytest.raises(main.UsageError, match=names):
+    with pytest.raises(UsageError, match=names):
         main.parse_flags(flags)
 
 

@@ -182,14 +182,15 @@ def test_advantages_subtract_the_baseline_and_normalize(tiny):
     trainer = main.build_trainer(config, torch.device('cpu'))
     observations = torch.randn(64, 2) * torch.tensor([0.5, 0.03]) + torch.tensor([-0.5, 0.0])
     returns = -torch.arange(64, dtype=torch.float32)
+    before = copy.deepcopy(trainer.value_network)
     with torch.no_grad():
         values = trainer.value_network(observations)
     baseline, value_loss = trainer.fit_baseline(observations, returns, [64])
-    torch.testing.assert_close(baseline, values * config['RETURN_SCALE'])
+    torch.testing.assert_close(baseline, values * config['RETURN_SCALE'])    # V before the fit
     assert value_loss == pytest.approx(((values - returns / config['RETURN_SCALE']) ** 2).mean().item())
-    # the value gradient is that of mean (V - G / scale)^2
-    want = torch.autograd.grad(((trainer.value_network(observations) - returns / config['RETURN_SCALE']) ** 2).mean(),
-                               trainer.value_network.fc3.bias)[0]
+    # the value gradient it stepped on is that of mean (V - G / scale)^2
+    want = torch.autograd.grad(((before(observations) - returns / config['RETURN_SCALE']) ** 2).mean(),
+                               before.fc3.bias)[0]
     torch.testing.assert_close(trainer.value_network.fc3.bias.grad, want)
     raw = returns - baseline
     got = main.compute_advantages(returns, baseline, normalize=config['NORMALIZE_ADVANTAGES'])

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import main
+from plumbing.errors import UsageError
 from conftest import ROOT, run_main
 from plumbing import memory, preflight
 
@@ -37,7 +38,7 @@ def test_each_flag_that_sizes_memory_is_refused_past_what_is_free(tmp_path, monk
     monkeypatch.setattr(memory, 'free_memory', lambda: 8 * GIB)
     config = main.parse_flags(flags)
     evaluated = 'PolicyNetwork' if not config['TRAIN'] else None
-    with pytest.raises(main.UsageError, match=rf"^{refused}=\d+: .* of memory, and 8.0 GiB are "
+    with pytest.raises(UsageError, match=rf"^{refused}=\d+: .* of memory, and 8.0 GiB are "
                                               rf"free here; use a smaller {refused}$"):
         memory.check_memory(config, main.build_networks, main.make_env, evaluated)
 
@@ -115,7 +116,7 @@ def test_a_checkpoint_to_evaluate_is_also_checked(tmp_path, monkeypatch, tiny):
     assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
     monkeypatch.setattr(memory, 'free_memory', lambda: 1 * GIB)
     config = main.parse_flags(['TRAIN=False', f'MODEL_PATH={model}', 'EVAL_EPISODES=1000000'])
-    with pytest.raises(main.UsageError, match='^EVAL_EPISODES=1000000: '):
+    with pytest.raises(UsageError, match='^EVAL_EPISODES=1000000: '):
         preflight.check_before_any_work(config, main.check_flags, main.build_networks, main.make_env)
     # a HIDDEN_DIM that the evaluated checkpoint does not use is not asked
     config = main.parse_flags(['TRAIN=False', f'MODEL_PATH={model}', 'HIDDEN_DIM=1000000000'])

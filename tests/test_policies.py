@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import main
+from plumbing.errors import UsageError
 from plumbing.envs import FRAME_STACK
 from conftest import run_main
 
@@ -103,7 +104,7 @@ def test_a_variants_values_apply_unless_the_flag_is_given():
             config = main.parse_flags([f'{flag}={value}', f'{name}={written_against}'])
             assert config[name] == written_against and config.origins[name] == 'the command line'
     assert main.parse_flags([])['STOP_RETURN'] == main.STOP_RETURN
-    with pytest.raises(main.UsageError, match='EVAL_GIVE_UP=True needs MountainCar-v0'):
+    with pytest.raises(UsageError, match='EVAL_GIVE_UP=True needs MountainCar-v0'):
         main.parse_flags(['ENV_ID=MountainCarContinuous-v0', 'EVAL_GIVE_UP=True'])
 
 
@@ -232,9 +233,9 @@ def test_cnn_defaults_and_refusals():
     cnn = main.parse_flags(['POLICY=cnn'])
     assert cnn['MAX_ENV_STEPS'] < main.MAX_ENV_STEPS and cnn['MAX_TRAIN_SECONDS'] == main.MAX_TRAIN_SECONDS
     assert main.parse_flags([])['LEARNING_RATE'] == main.LEARNING_RATE
-    with pytest.raises(main.UsageError, match='HIDE_VELOCITY=True'):
+    with pytest.raises(UsageError, match='HIDE_VELOCITY=True'):
         main.parse_flags(['POLICY=cnn', 'HIDE_VELOCITY=True'])
-    with pytest.raises(main.UsageError, match='RENDER_MODE=human'):
+    with pytest.raises(UsageError, match='RENDER_MODE=human'):
         main.parse_flags(['POLICY=cnn', 'RENDER_MODE=human'])
     # each variant runs with every value it lists, not the MLP's
     for (flag, value), changes in main.VARIANTS.items():

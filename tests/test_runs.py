@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import main
+from plumbing.errors import TrainingDiverged, UsageError
 from plumbing import files
 from plumbing.training_log import TrainingLog
 from conftest import run_main
@@ -215,26 +216,28 @@ class Boom:
 def test_params_file_round_trip_and_refusals(tmp_path):
     defaults = main.parse_flags([])
     path = tmp_path / 'params.pkl'
-    files.save_params_file(str(path), {'LEARNING_RATE': 0.002, 'GAMMA': 0.995, 'NUM_ENVS': 8})
+    tuned = {'LEARNING_RATE': 0.002, 'GAMMA': 0.995, 'NUM_ENVS': 8, 'MAX_GRAD_NORM': None}
+    files.save_params_file(str(path), tuned)
     params = main.load_params(str(path), defaults)
-    assert params == {'LEARNING_RATE': 0.002, 'GAMMA': 0.995, 'NUM_ENVS': 8}
+    assert params == tuned                  # None: an optional flag off, as the study chose
     assert isinstance(params['NUM_ENVS'], int)
 
     evil = tmp_path / 'evil.pkl'
     evil.write_bytes(pickle.dumps({'LEARNING_RATE': Boom(), 'GAMMA': 0.99}))
-    with pytest.raises(main.UsageError, match='PARAMS_PATH'):
+    with pytest.raises(UsageError, match='PARAMS_PATH'):
         main.load_params(str(evil), defaults)
     assert not (tmp_path / 'pwned.txt').exists() and not os.path.exists('pwned.txt')
 
     for bad, words in [({'lr': 0.001, 'gamma': 0.99}, "'lr' is not a numeric flag"),
                        ({'MODEL_PATH': 'x.pth'}, "'MODEL_PATH' is not a numeric flag"),
                        ({'NUM_ENVS': 8.5}, "NUM_ENVS=8.5: must be an integer"),
+                       ({'NUM_ENVS': None}, "NUM_ENVS=None: must be an integer"),
                        ({'BASELINE': 1}, "'BASELINE' is not a numeric flag"),
                        ({'LEARNING_RATE': -1.0}, "LEARNING_RATE=-1.0: must be > 0"),
                        ([0.001, 0.99], "expected a dict")]:
         wrong = tmp_path / 'wrong.pkl'
         wrong.write_bytes(pickle.dumps(bad))
-        with pytest.raises(main.UsageError, match=f"PARAMS_PATH=.*{words}"):
+        with pytest.raises(UsageError, match=f"PARAMS_PATH=.*{words}"):
             main.load_params(str(wrong), defaults)
     result = run_main(['LOAD_PARAMS=True', f'PARAMS_PATH={wrong}'], tmp_path)
     assert result.returncode == 2 and 'PARAMS_PATH' in result.stderr
@@ -508,7 +511,7 @@ def test_weights_that_became_inf_never_replace_the_last_checkpoint(tiny, tmp_pat
     saved = path.read_bytes()
     with torch.no_grad():
         next(getattr(trainer, network).parameters())[0] = float('inf')   # a finite loss, an inf step
-    with pytest.raises(main.TrainingDiverged, match='weights became NaN or inf'):
+    with pytest.raises(TrainingDiverged, match='weights became NaN or inf'):
         trainer.save_checkpoint(path)
     assert path.read_bytes() == saved
 
@@ -658,7 +661,7 @@ def test_a_nearly_full_disk_is_refused(tmp_path, monkeypatch):
     import collections
     usage = collections.namedtuple('usage', 'total used free')
     monkeypatch.setattr(files.shutil, 'disk_usage', lambda path: usage(10 ** 9, 10 ** 9 - 2 ** 20, 2 ** 20))
-    with pytest.raises(main.UsageError, match=r'MODEL_PATH=.*less than 16 MiB free'):
+    with pytest.raises(UsageError, match=r'MODEL_PATH=.*less than 16 MiB free'):
         files.check_writable('MODEL_PATH', str(tmp_path / 'm.pth'))
     assert os.listdir(tmp_path) == []
 

@@ -278,10 +278,12 @@ def test_a_trial_whose_seeds_did_not_all_stop_cannot_win(tiny, tmp_path):
 
     def finished(steps, stops):     # a stop's env steps, or the score of a run that did not stop
         trial = study.ask()
-        ends = [{'env_steps': stop, 'stopped': True, 'score': None} if stop > 0 else
-                {'env_steps': 600_000, 'stopped': False, 'score': stop} for stop in stops]
-        studies.record_seeds(trial, steps, ends, config)
-        study.tell(trial, sum(steps) / len(steps))
+        seeds = [{'steps': n, 'env_steps': stop, 'stopped': True, 'score': None} if stop > 0 else
+                 {'steps': n, 'env_steps': 600_000, 'stopped': False, 'score': stop}
+                 for n, stop in zip(steps, stops)]
+        value = studies.record_seeds(trial, seeds, config)
+        assert value == sum(steps) / len(steps)           # the mean over the seeds
+        study.tell(trial, value)
         return trial.number
     fast_but_unsolved = finished([50_000, 60_000], [400_000, -100.5])
     solved = finished([90_000, 100_000], [300_000, -99.9])
