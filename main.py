@@ -34,7 +34,6 @@ from plumbing import study as studies
 from plumbing.cpu import choose_device, onednn, torch_threads
 from plumbing.envs import action_dim, gym_make, make_envs, observed, reward_threshold, wrapper
 from plumbing.episodes import EpisodeRecorder, chunks, recent_steps
-from plumbing.errors import check_finite
 from plumbing.training_run import TrainingRun
 
 
@@ -53,7 +52,6 @@ TRAINING_EPISODES = 100_000   # most training episodes (article: 1,000); a run s
 FINETUNE_TRIALS = 40          # trials of the study, counted across all its workers (article: 100)
 GAMMA = 0.998                 # discount per env step: an action held k steps, gamma^k (article: 0.99)
 LEARNING_RATE = 1.06e-3       # Adam learning rate of the policy network (article: 1e-3)
-LR_HALF_LIFE = None           # env steps in which the policy's learning rate halves; None: constant
 # What its code fixed: the env, the network, the device, the seed
 ENV_ID = 'MountainCar-v0'     # the Gymnasium env; 'MountainCarContinuous-v0': the Gaussian policy
 POLICY = 'mlp'                # 'mlp': feed-forward (4.2); 'lstm', 'cnn': recurrent, convolutional
@@ -79,6 +77,7 @@ BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of
 MAX_LAG = None                # learn only from steps sampled <= this many updates ago; None: all
 VALUE_LEARNING_RATE = 9.82e-4  # Adam learning rate of the value network
 VALUE_UPDATES = 1             # steps that fit the value network to each batch's returns
+LR_HALF_LIFE = None           # env steps in which the policy's learning rate halves; None: constant
 MAX_GRAD_NORM = None          # clip the policy gradient's norm to this before its step; None: never
 ADAM_BETA1 = 0.9              # Adam's beta_1 for both networks: how long its average of gradients is
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
@@ -178,10 +177,9 @@ class ObservationScaler(nn.Module):
 
 
 class Policy(nn.Module):
-    """What REINFORCE and the evaluation ask of a policy network: distribution(states), pi(.|s)
-    as a torch distribution (log_prob, entropy, mode); sample(states, rng); greedy(states); and
-    start(n) before stepping n envs, forget(i) when env i starts anew (a feed-forward policy
-    remembers nothing: they do nothing)."""
+    """What REINFORCE and the evaluation ask of a policy network: distribution(states), pi(.|s) as a
+    torch distribution (log_prob, entropy, mode); sample(states, rng); greedy(states); start(n) before
+    stepping n envs and forget(i) when env i starts anew (a feed-forward policy: both do nothing)."""
     frames = False          # True: it sees rendered frames, not states
     action_repeat = 1       # the env steps it holds each action for (ACTION_REPEAT), in every episode
     env_id = None           # the env it is trained on (build_networks and load_policy set both)
@@ -392,9 +390,8 @@ POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyN
 
 def compute_discounted_rewards(rewards, gamma, final_value=0.0):
     """3.2.2: the return G_t = sum_k gamma^k r_{t+k} for every step t of an episode, in one backward
-    pass (the article summed the series afresh at every step, O(T^2): minutes for a long early
-    episode). REINFORCE passes gamma = GAMMA^ACTION_REPEAT, the discount of one held action.
-    final_value is G_T: 0 at the goal, V(s_T) where a time limit cut the episode."""
+    pass (the article summed the series afresh at every step, O(T^2): minutes for a long episode).
+    gamma: GAMMA^ACTION_REPEAT, one held action's; final_value: G_T, 0 at the goal, V(s_T) at a cut."""
     returns = np.empty(len(rewards), dtype=np.float32)
     cumulative_reward = final_value
     for t in reversed(range(len(rewards))):
@@ -625,7 +622,7 @@ class REINFORCE:
         if config['LR_HALF_LIFE'] is not None:
             halvings = self.env_steps / config['LR_HALF_LIFE']
             self.optimizer.param_groups[0]['lr'] = config['LEARNING_RATE'] * 0.5 ** halvings
-        check_finite('policy loss', loss, self.env_steps)
+        errors.check_finite('policy loss', loss, self.env_steps)
         if config['MAX_GRAD_NORM'] is not None:   # ADDED: a step no longer than MAX_GRAD_NORM
             nn.utils.clip_grad_norm_(self.policy_network.parameters(), config['MAX_GRAD_NORM'])
         self.optimizer.step()
@@ -648,7 +645,7 @@ class REINFORCE:
             for chunk, _, weight in chunks(lengths, self.device):
                 value = self.value_network(observations[chunk])
                 value_loss = ((value - returns[chunk] / self.config['RETURN_SCALE']) ** 2).mean()
-                check_finite('value loss', value_loss.item(), self.env_steps)
+                errors.check_finite('value loss', value_loss.item(), self.env_steps)
                 (value_loss * weight).backward()
                 losses[-1] += value_loss.item() * weight
                 if len(losses) == 1:        # the first pass: V as it was before this batch
@@ -682,8 +679,7 @@ def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu'
     on seeds first_seed, first_seed + 1, ..., side by side (vector=True: the vector env, the same
     numbers). With a pass_mark, it gives up once the mean can no longer reach it: every reward of
     MountainCar-v0 is -1, so a return so far bounds the final one. progress: counts the steps."""
-    envs = make_envs(n_episodes, make_env, env_id, policy_network.frames, policy_network.action_repeat,
-                     vector)
+    envs = make_envs(n_episodes, make_env, env_id, policy_network.frames, policy_network.action_repeat, vector)
     observations = envs.reset(range(first_seed, first_seed + n_episodes))
     returns = np.zeros(n_episodes)
     reached_goal = np.zeros(n_episodes, dtype=bool)
@@ -749,8 +745,7 @@ class Optimizer:
     CHECK_EVERY = 10_000      # env steps between two checks of a trial on the fixed starts
 
     def __init__(self, config, device):
-        self.config = config
-        self.device = device
+        self.config, self.device = config, device
 
     def suggest_flags(self, trial):
         """The tuned flags' values for this trial (suggest_float: the article's log-uniform and
@@ -809,8 +804,7 @@ def choose_hyperparameters(config, tuned_params=None):
     elif config['LOAD_PARAMS']:
         params, source = load_params(config['PARAMS_PATH'], config), config['PARAMS_PATH']
     else:
-        print(f"Training with lr={config['LEARNING_RATE']:.3g}, gamma={config['GAMMA']:.5g} "
-              f"(from the flags)")
+        print(f"Training with lr={config['LEARNING_RATE']:.3g}, gamma={config['GAMMA']:.5g} (from the flags)")
         return config
     print(f"Training with the tuned flags from {source}: {command_line.format_flags(params)}")
     return config.updated(params, source)
@@ -825,11 +819,10 @@ def load_params(path, config):
 
 
 class ActionRepeat(gym.Wrapper):
-    """ADDED (ACTION_REPEAT, README: How it works): one step of the agent is `repeat` steps of the
-    env with the same action, fewer where the episode ends first; r_t is the sum of their rewards,
-    and info['env_steps'] says how many it took (the article chose an action every env step). The
-    env's time limit and reward count every env step. film: a list that, when given, gets each
-    env step's rendered frame (the video)."""
+    """ADDED (ACTION_REPEAT, README: How it works): one step of the agent is `repeat` steps of the env
+    with the same action, fewer where the episode ends first; r_t is the sum of their rewards, and
+    info['env_steps'] says how many (the article acted every env step; the time limit and reward
+    still count env steps). film: a list that, when given, gets each env step's frame (the video)."""
 
     def __init__(self, env, repeat):
         super().__init__(env)
@@ -940,8 +933,7 @@ def train_policy(config, device, summary):
     trainer = build_trainer(config, device)
     if config['RESUME']:
         trainer.load_checkpoint(config['MODEL_PATH'])
-        print(f"Resuming from {config['MODEL_PATH']}: {trainer.episode:,} episodes, "
-              f"{trainer.env_steps:,} steps")
+        print(f"Resuming from {config['MODEL_PATH']}: {trainer.episode:,} episodes, {trainer.env_steps:,} steps")
     print(progress.training_line(config))
     started, steps_before = time.perf_counter(), trainer.env_steps
     with training_log.open_training_log(config, trainer.env_steps if config['RESUME'] else None) as log:
@@ -972,8 +964,7 @@ def evaluate_and_film(policy, config, device, summary):
         summary['video_frames'] = frames
         print(f"Saved video of one greedy episode ({frames} frames) to {config['VIDEO_PATH']}")
     written = [config[flag] for flag in preflight.written_flags(config)]
-    progress.print_summary(config, default_config(), summary, written, type(policy).__name__,
-                           threshold)
+    progress.print_summary(config, default_config(), summary, written, type(policy).__name__, threshold)
 
 
 def default_config():

@@ -87,7 +87,7 @@ def test_unavailable_device_is_refused():
 
 def test_readme_flag_table_matches_the_flags():
     with open(os.path.join(ROOT, 'README.md')) as f:
-        rows = re.findall(r'^\| `([A-Z_]+)` \| `(.*?)` \| (.*) \|$', f.read(), re.MULTILINE)
+        rows = re.findall(r'^\| `([A-Z][A-Z0-9_]*)` \| `(.*?)` \| (.*) \|$', f.read(), re.MULTILINE)
     comments = flag_comments(os.path.join(ROOT, 'main.py'), main.FLAGS)
     assert [name for name, _, _ in rows] == list(comments)
     for name, default, comment in rows:
