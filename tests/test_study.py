@@ -308,3 +308,12 @@ def test_a_study_of_the_older_objective_is_refused_untouched(tmp_path):
         "maximizes a score (the greedy mean return of an older objective); choose another "
         "STUDY_NAME or STORAGE"]
     assert storage.read_bytes() == journal
+
+
+def test_the_shipped_params_are_the_best_trial_of_the_shipped_study():
+    study = load_study(os.path.join(ROOT, 'model', 'study.log'))
+    best = studies.best_trial(study)
+    assert best.user_attrs['unsolved_seeds'] == 0          # every seed went on to a confirmed -100
+    assert len(counted_trials(study)) == 40 and all(t.state.is_finished() for t in study.trials)
+    shipped = main.load_params(os.path.join(ROOT, 'params.pkl'), main.parse_flags([]))
+    assert shipped == best.params and set(shipped) == set(main.Optimizer.SEARCH_SPACE)
