@@ -14,7 +14,8 @@ cross it:
   training_run    REINFORCE.train's loop besides the algorithm: budgets, schedule, stop rule
   training_log    the training log (a CSV row per update) and the learning curve
   progress        what a person sees: progress lines and bar, Ctrl-C and SIGTERM, the summary
-  study           the Optuna study's storage, budget of trials, pruner, heartbeat and plots
+  study           the Optuna study's storage, its measure of a trial's seed, budget, pruner,
+                  heartbeat and plots
   cpu             PyTorch's devices: DEVICE's choice; the CPU's threads and oneDNN
   errors          the errors main() turns into exit statuses, and the NaN check
 

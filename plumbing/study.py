@@ -1,8 +1,10 @@
-"""The Optuna study's plumbing: its storage (a journal file, or PostgreSQL), its budget of trials
-shared by every worker, the heartbeat that reruns a killed worker's trial, and its plots.
+"""The Optuna study's plumbing: its storage (a journal file, or PostgreSQL), the measure of a
+trial's seed (FirstThreshold: env steps to -110 on fixed validation starts, and how the run
+ended), its budget of trials shared by every worker, the heartbeat that reruns a killed worker's
+trial, and its plots.
 
-Optimizer (main.py, the article's 4.4) holds the search space, the objective and the pruner's
-settings; this module keeps the study going around them.
+Optimizer (main.py, the article's 4.4) holds the search space and the objective; this module
+keeps the study going around them.
 """
 import contextlib
 import json
