@@ -171,8 +171,8 @@ def check_config(config, search_space):
             f"POLICY_AVERAGE={config['POLICY_AVERAGE']}: must be in (0, 1]")
     for name in ('LEARNING_RATE', 'VALUE_LEARNING_RATE', 'RETURN_SCALE'):
         require(config[name] > 0, f"{name}={config[name]}: must be > 0")
-    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'ACTION_REPEAT', 'EVAL_EPISODES', 'VALUE_UPDATES',
-                 'CONFIRM_EPISODES', 'EVAL_INTERVAL', 'HIDDEN_DIM', 'TRAINING_EPISODES',
+    for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'ACTION_REPEAT', 'EVAL_EPISODES',
+                 'VALUE_UPDATES', 'CONFIRM_EPISODES', 'EVAL_INTERVAL', 'HIDDEN_DIM', 'TRAINING_EPISODES',
                  'MAX_ENV_STEPS', 'FINETUNE_TRIALS', 'FINETUNE_STEPS', 'FINETUNE_SEEDS'):
         require(config[name] >= 1, f"{name}={config[name]}: must be at least 1")
     require(config['MAX_GRAD_NORM'] is None or config['MAX_GRAD_NORM'] > 0,

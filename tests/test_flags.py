@@ -50,6 +50,10 @@ def test_values_are_typed_by_the_default():
     ('MAX_LAG=-1', 'MAX_LAG=-1: must be at least 0'),
     ('MAX_LAG=2.5', 'MAX_LAG'),
     ('ACTION_REPEAT=0', 'ACTION_REPEAT=0: must be at least 1'),
+    ('VALUE_UPDATES=0', 'VALUE_UPDATES=0: must be at least 1'),
+    ('LR_HALF_LIFE=0', 'LR_HALF_LIFE=0.0: must be > 0 env steps, or None'),
+    ('MAX_GRAD_NORM=-1', 'MAX_GRAD_NORM=-1.0: must be > 0, or None'),
+    ('ADAM_BETA1=1', 'ADAM_BETA1=1.0: must be in [0, 1)'),
 ])
 def test_bad_flags_are_refused(arg, words):
     with pytest.raises(UsageError, match=None) as error:
