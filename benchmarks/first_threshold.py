@@ -38,9 +38,9 @@ class ReachedThreshold(Exception):
     pass
 
 
-def held_out_trainer(episodes, scores, first_start=HELDOUT_SEED):
-    """A REINFORCE that scores its averaged policy on the held-out starts at each evaluation
-    (appending to scores) and ends the run at the first score at the env's threshold."""
+def held_out_trainer(episodes, scores, first_start):
+    """A REINFORCE that scores its averaged policy on the starts from seed first_start at each
+    evaluation (appending to scores) and ends the run at the first score at the env's threshold."""
     class HeldOut(main.REINFORCE):
         def train(self, *args, **kwargs):
             return super().train(*args, on_evaluation=self.score_held_out, **kwargs)

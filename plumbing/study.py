@@ -160,11 +160,10 @@ class FirstThreshold:
         FINETUNE_STEPS * (1 + to_go / span), span the points from a policy that never reaches the
         goal (-200 on MountainCar-v0) to the threshold, so that nearer is better, never better
         than a crossing."""
-        budget = self.config['FINETUNE_STEPS']
         if self.first is not None:
             return self.first
         span = self.threshold + gym.spec(self.config['ENV_ID']).max_episode_steps
-        return budget * (1 + min(self.to_go / span, 1.0))
+        return self.config['FINETUNE_STEPS'] * (1 + min(self.to_go / span, 1.0))
 
     def result(self, trainer):
         """The seed's env steps to the threshold (steps()), and how its run ended: its env steps,
