@@ -8,6 +8,7 @@ terminated, truncated, env steps, reset_one(i), state(i) / restore(i, saved) for
 and close().
 """
 import functools
+import math
 import os
 
 import gymnasium as gym
@@ -206,6 +207,8 @@ class MountainCarVector:
         """As GymnasiumEnvs.step: one step of the agent for cars `which` (default: all)."""
         which = np.arange(len(self)) if which is None else np.asarray(which)
         actions = np.asarray(actions)
+        if len(which) == 1:
+            return self.step_one(int(which[0]), int(actions.reshape(-1)[0]))
         position, velocity = self.position[which], self.velocity[which]
         elapsed = self.elapsed_steps[which]
         running = np.ones(len(which), dtype=bool)      # cars whose episode has not ended
@@ -226,6 +229,20 @@ class MountainCarVector:
         self.position[which], self.velocity[which], self.elapsed_steps[which] = position, velocity, elapsed
         # every env step's reward is -1
         return self.observations(which), -env_steps.astype(np.float64), terminated, truncated, env_steps
+
+    def step_one(self, i, action):
+        """step for one car in Python floats, eight times sooner than in arrays of one (numpy's
+        cost per call, not the physics, is most of a step of one car): the same bits (car_step_one)."""
+        position, velocity = float(self.position[i]), float(self.velocity[i])
+        elapsed, env_steps = int(self.elapsed_steps[i]), 0
+        terminated = truncated = False
+        while env_steps < self.repeat and not (terminated or truncated):
+            position, velocity, terminated = car_step_one(self.car, position, velocity, action)
+            env_steps, elapsed = env_steps + 1, elapsed + 1
+            truncated = self.time_limit is not None and elapsed >= self.time_limit
+        self.position[i], self.velocity[i], self.elapsed_steps[i] = position, velocity, elapsed
+        return (np.array([[position, velocity]], dtype=np.float32), np.array([-float(env_steps)]),
+                np.array([terminated]), np.array([truncated]), np.array([env_steps]))
 
     def state(self, i):
         """The dict env_state gives for a gymnasium env: a checkpoint holds the same either way."""
@@ -275,10 +292,22 @@ def car_step(car, position, velocity, action):
     gymnasium calls math.cos: the same bits on this project's machine (tests/test_envs.py checks
     3,000 states); a platform whose numpy rounds a cosine otherwise fails that test."""
     velocity = velocity + ((action - 1) * car.force + np.cos(3 * position) * (-car.gravity))
-    velocity = np.clip(velocity, -car.max_speed, car.max_speed)
-    position = np.clip(position + velocity, car.min_position, car.max_position)
+    # np.minimum(np.maximum(x, low), high): the bits of np.clip, in half its time on a few cars
+    velocity = np.minimum(np.maximum(velocity, -car.max_speed), car.max_speed)
+    position = np.minimum(np.maximum(position + velocity, car.min_position), car.max_position)
     velocity = np.where((position == car.min_position) & (velocity < 0), 0.0, velocity)
     return position, velocity, (position >= car.goal_position) & (velocity >= car.goal_velocity)
+
+
+def car_step_one(car, position, velocity, action):
+    """car_step for one car in floats: MountainCarEnv.step's own lines (math.cos, and min/max for
+    np.clip), so the same bits as gymnasium's env and as car_step (tests/test_envs.py)."""
+    velocity += (action - 1) * car.force + math.cos(3 * position) * (-car.gravity)
+    velocity = min(max(velocity, -car.max_speed), car.max_speed)
+    position = min(max(position + velocity, car.min_position), car.max_position)
+    if position == car.min_position and velocity < 0:
+        velocity = 0.0
+    return position, velocity, position >= car.goal_position and velocity >= car.goal_velocity
 
 
 def env_state(env):

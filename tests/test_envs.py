@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import main
-from plumbing.envs import GymnasiumEnvs, MountainCarFrames, MountainCarVector, car_step
+from plumbing.envs import GymnasiumEnvs, MountainCarFrames, MountainCarVector, car_step, car_step_one
 from test_runs import PushWithVelocity, interrupted_and_resumed, params_of, tiny_trainer
 
 
@@ -14,7 +14,7 @@ def both_kinds(n, repeat, limit):
 
 
 def test_car_step_lands_every_car_on_the_bits_of_gymnasiums_step():
-    """The physics of MountainCarVector and of benchmarks/optimum.py's search."""
+    """The physics of MountainCarVector (arrays, and one car) and of benchmarks/optimum.py's search."""
     env = main.gym.make('MountainCar-v0')
     env.reset(seed=0)
     car = env.unwrapped
@@ -28,17 +28,20 @@ def test_car_step_lands_every_car_on_the_bits_of_gymnasiums_step():
         car.state = np.array([p, v])
         terminated = car.step(int(a))[2]
         assert (p_next, v_next) == tuple(car.state) and arrived == terminated
+        assert car_step_one(car, float(p), float(v), int(a)) == (p_next, v_next, terminated)
     assert at_goal.sum() > 10     # starts near the flag, some of them reaching it
 
 
+@pytest.mark.parametrize('n', [8, 1], ids=['8-cars', 'one-car'])
 @pytest.mark.parametrize('repeat', [1, 8])
 @pytest.mark.parametrize('limit', [-1, 150], ids=['no-time-limit', 'limit-150'])
-def test_the_vector_env_steps_resets_and_saves_as_gymnasiums_envs_do(repeat, limit):
-    vector, gymnasium = both_kinds(8, repeat, limit)
+def test_the_vector_env_steps_resets_and_saves_as_gymnasiums_envs_do(n, repeat, limit):
+    # one car steps in floats (MountainCarVector.step_one), several in arrays: the same bits
+    vector, gymnasium = both_kinds(n, repeat, limit)
     assert isinstance(vector, MountainCarVector) and isinstance(gymnasium, GymnasiumEnvs)
     assert (vector.observation_space, vector.action_space) == \
         (gymnasium.observation_space, gymnasium.action_space)
-    seeds = [17 * i + 3 for i in range(8)]
+    seeds = [17 * i + 3 for i in range(n)]
     observations = vector.reset(seeds)
     assert observations.tobytes() == gymnasium.reset(seeds).tobytes()
     rng = np.random.default_rng(0)
@@ -47,7 +50,7 @@ def test_the_vector_env_steps_resets_and_saves_as_gymnasiums_envs_do(repeat, lim
         # mostly push with the velocity (episodes that reach the flag, and hit the left wall),
         # sometimes a random action
         push = np.where(observations[:, 1] >= 0, 2, 0)
-        actions = np.where(rng.random(8) < 0.8, push, rng.integers(0, 3, 8))
+        actions = np.where(rng.random(n) < 0.8, push, rng.integers(0, 3, n))
         got, want = vector.step(actions), gymnasium.step(actions)
         for a, b in zip(got, want):    # observations, rewards, terminated, truncated, env steps
             assert a.shape == b.shape and a.tobytes() == b.astype(a.dtype).tobytes()
@@ -61,16 +64,16 @@ def test_the_vector_env_steps_resets_and_saves_as_gymnasiums_envs_do(repeat, lim
     assert seen['terminated'] > 20 and seen['left wall'] > 0
     assert (seen['truncated'] > 0) == (limit != -1)
     # a checkpoint holds the same state either way, and either kind restores the other's
-    for i in range(8):
+    for i in range(n):
         a, b = vector.state(i), gymnasium.state(i)
         assert torch.equal(a['state'], b['state']) and a['rng'] == b['rng']
         assert a['elapsed_steps'] == b['elapsed_steps']
-    restored_vector, restored_gymnasium = both_kinds(8, repeat, limit)
+    restored_vector, restored_gymnasium = both_kinds(n, repeat, limit)
     restored_gymnasium.reset(seeds)
-    for i in range(8):
+    for i in range(n):
         restored_vector.restore(i, gymnasium.state(i))
         restored_gymnasium.restore(i, vector.state(i))
-    actions = rng.integers(0, 3, 8)
+    actions = rng.integers(0, 3, n)
     for a, b, c in zip(vector.step(actions), restored_vector.step(actions),
                        restored_gymnasium.step(actions)):
         assert a.tobytes() == b.tobytes() == c.astype(a.dtype).tobytes()
