@@ -161,14 +161,20 @@ class GymnasiumEnvs:
             env.close()
 
 
+# Up to this many cars, a step in Python floats, car by car, is sooner than one in numpy arrays,
+# whose fixed cost per call, not the physics, is most of a step of a few cars (benchmarks/few_cars.py)
+FEW_CARS = 16
+
+
 class MountainCarVector:
-    """VECTOR_ENV: MountainCar-v0's cars as numpy arrays, all stepped by one array operation:
+    """VECTOR_ENV: MountainCar-v0's cars stepped together, as gymnasium's env steps one:
     gymnasium's own physics (MountainCarEnv.step, its constants read from it), the floats added
     in its order so that every car lands on the bits gymnasium's env gives, with its time limit,
-    main.py's ActionRepeat (each action held for action_repeat env steps: the loop in step) and
-    each car's own generator for its starts, seeded as gymnasium
-    seeds it (tests/test_envs.py checks all of it against gymnasium's envs). A run is the same to
-    the last bit either way, and its collection takes a third of the time: each gymnasium step
+    main.py's ActionRepeat (each action held for action_repeat env steps) and each car's own
+    generator for its starts, seeded as gymnasium seeds it (tests/test_envs.py checks all of it
+    against gymnasium's envs). Up to FEW_CARS cars (training's) step car by car in Python floats
+    (step_one), more (an evaluation's hundreds) in numpy arrays, all at once. A run is the same to
+    the last bit either way, and its collection takes a fraction of the time: each gymnasium step
     is a few Python calls through its wrappers, and those calls, not the physics, were most of
     a training step (benchmarks/README.md: where_time_goes). Gymnasium's CartPole has such a
     vector env of its own; MountainCar has none. POLICY='cnn' steps MountainCarFrames; the video
@@ -207,8 +213,11 @@ class MountainCarVector:
         """As GymnasiumEnvs.step: one step of the agent for cars `which` (default: all)."""
         which = np.arange(len(self)) if which is None else np.asarray(which)
         actions = np.asarray(actions)
-        if len(which) == 1:
-            return self.step_one(int(which[0]), int(actions.reshape(-1)[0]))
+        if len(which) <= FEW_CARS:
+            cars = [self.step_one(i, action) for i, action in zip(which.tolist(), actions.tolist())]
+            position, velocity, terminated, truncated, env_steps = (np.array(x) for x in zip(*cars))
+            return (np.stack([position, velocity], axis=1).astype(np.float32),
+                    -env_steps.astype(np.float64), terminated, truncated, env_steps)
         position, velocity = self.position[which], self.velocity[which]
         elapsed = self.elapsed_steps[which]
         running = np.ones(len(which), dtype=bool)      # cars whose episode has not ended
@@ -231,8 +240,8 @@ class MountainCarVector:
         return self.observations(which), -env_steps.astype(np.float64), terminated, truncated, env_steps
 
     def step_one(self, i, action):
-        """step for one car in Python floats, eight times sooner than in arrays of one (numpy's
-        cost per call, not the physics, is most of a step of one car): the same bits (car_step_one)."""
+        """One step of the agent for car i in Python floats: its position, velocity, terminated,
+        truncated and env steps. With car_step_one, the same bits as in arrays."""
         position, velocity = float(self.position[i]), float(self.velocity[i])
         elapsed, env_steps = int(self.elapsed_steps[i]), 0
         terminated = truncated = False
@@ -241,8 +250,7 @@ class MountainCarVector:
             env_steps, elapsed = env_steps + 1, elapsed + 1
             truncated = self.time_limit is not None and elapsed >= self.time_limit
         self.position[i], self.velocity[i], self.elapsed_steps[i] = position, velocity, elapsed
-        return (np.array([[position, velocity]], dtype=np.float32), np.array([-float(env_steps)]),
-                np.array([terminated]), np.array([truncated]), np.array([env_steps]))
+        return position, velocity, terminated, truncated, env_steps
 
     def state(self, i):
         """The dict env_state gives for a gymnasium env: a checkpoint holds the same either way."""

@@ -87,6 +87,14 @@ def test_where_time_goes_runs(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_few_cars_times_both_ways_of_stepping_the_cars(tmp_path):
+    out = run_benchmark('few_cars.py', ['--calls', '50', '--cars', '1,20'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    rows = re.findall(r'^(\d+) \| ([\d.]+) \| [\d,]+ \| ([\d.]+) \| [\d,]+ \| [\d.]+x$', out.stdout, re.MULTILINE)
+    assert [n for n, _, _ in rows] == ['1', '20'] and all(float(a) > 0 and float(f) > 0 for _, a, f in rows)
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize('kind', ['raw', 'vector', 'ours'])
 def test_throughput_workers_count_their_steps(tmp_path, kind):
     out = run_benchmark('throughput.py', ['--worker', kind, '--steps', '3000', '--', *TINY], tmp_path)

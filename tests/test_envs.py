@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import main
-from plumbing.envs import GymnasiumEnvs, MountainCarFrames, MountainCarVector, car_step, car_step_one
+from plumbing.envs import FEW_CARS, GymnasiumEnvs, MountainCarFrames, MountainCarVector, car_step, car_step_one
 from test_runs import PushWithVelocity, interrupted_and_resumed, params_of, tiny_trainer
 
 
@@ -32,11 +32,12 @@ def test_car_step_lands_every_car_on_the_bits_of_gymnasiums_step():
     assert at_goal.sum() > 10     # starts near the flag, some of them reaching it
 
 
-@pytest.mark.parametrize('n', [8, 1], ids=['8-cars', 'one-car'])
+@pytest.mark.parametrize('n', [24, 8, 1], ids=['arrays-24-cars', 'floats-8-cars', 'floats-one-car'])
 @pytest.mark.parametrize('repeat', [1, 8])
 @pytest.mark.parametrize('limit', [-1, 150], ids=['no-time-limit', 'limit-150'])
 def test_the_vector_env_steps_resets_and_saves_as_gymnasiums_envs_do(n, repeat, limit):
-    # one car steps in floats (MountainCarVector.step_one), several in arrays: the same bits
+    # up to FEW_CARS cars step in floats (MountainCarVector.step_one), more in arrays: the same bits
+    assert 8 <= FEW_CARS < 24
     vector, gymnasium = both_kinds(n, repeat, limit)
     assert isinstance(vector, MountainCarVector) and isinstance(gymnasium, GymnasiumEnvs)
     assert (vector.observation_space, vector.action_space) == \

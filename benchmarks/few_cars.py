@@ -1,0 +1,58 @@
+"""A step of the vector env for n cars, in numpy arrays and in Python floats, side by side.
+
+    python benchmarks/few_cars.py [--calls 5000] [--cars 1,2,4,8,16,24,32,64]
+
+MountainCarVector steps up to plumbing.envs.FEW_CARS cars car by car in Python floats, and
+more in numpy arrays (the same bits either way: tests/test_envs.py). For each n this times
+--calls steps of the agent (each action held for main.py's ACTION_REPEAT env steps, random
+actions, the training time limit of the defaults) both ways, alternating, and prints the
+microseconds per call and env steps per second: where floats stop being sooner is FEW_CARS.
+"""
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
+import main  # noqa: E402
+from plumbing import envs  # noqa: E402
+
+
+def seconds_per_call(n, calls, few_cars):
+    """Steps n cars `calls` times with FEW_CARS set to few_cars; returns (seconds, env steps)."""
+    saved, envs.FEW_CARS = envs.FEW_CARS, few_cars
+    try:
+        cars = envs.MountainCarVector(n, main.TRAIN_TIME_LIMIT, main.ACTION_REPEAT)
+        cars.reset(range(n))
+        actions = np.random.default_rng(0).integers(0, 3, (calls, n))
+        env_steps, start = 0, time.perf_counter()
+        for row in actions:
+            _, _, terminated, truncated, steps = cars.step(row)
+            env_steps += int(steps.sum())
+            for i in np.flatnonzero(terminated | truncated):
+                cars.reset_one(i)
+        return time.perf_counter() - start, env_steps
+    finally:
+        envs.FEW_CARS = saved
+
+
+def main_benchmark(argv):
+    parser = argparse.ArgumentParser()
+    parser.add_argument('--calls', type=int, default=5000)
+    parser.add_argument('--cars', default='1,2,4,8,16,24,32,64')
+    args = parser.parse_args(argv)
+    print(f"FEW_CARS = {envs.FEW_CARS}; {args.calls:,} steps of the agent, each action held for "
+          f"{main.ACTION_REPEAT} env steps\n")
+    print("cars | arrays: us per call | env steps/s | floats: us per call | env steps/s | floats sooner by")
+    print("---|---|---|---|---|---")
+    for n in (int(c) for c in args.cars.split(',')):
+        arrays = seconds_per_call(n, args.calls, few_cars=0)
+        floats = seconds_per_call(n, args.calls, few_cars=n)
+        row = [f"{s / args.calls * 1e6:.1f} | {steps / s:,.0f}" for s, steps in (arrays, floats)]
+        print(f"{n} | {row[0]} | {row[1]} | {arrays[0] / floats[0]:.2f}x")
+
+
+if __name__ == '__main__':
+    main_benchmark(sys.argv[1:])
