@@ -50,8 +50,8 @@ SAVE_VIDEO = True             # True: record one greedy episode to VIDEO_PATH (a
 RENDER_MODE = None            # None: no window; 'human': show greedy episodes (article: 'rgb_array')
 TRAINING_EPISODES = 100_000   # most training episodes (article: 1,000); a run stops far sooner
 FINETUNE_TRIALS = 40          # trials of the study, counted across all its workers (article: 100)
-GAMMA = 0.998                 # discount per env step: an action held k steps, gamma^k (article: 0.99)
-LEARNING_RATE = 1.06e-3       # Adam learning rate of the policy network (article: 1e-3)
+GAMMA = 0.9971                # discount per env step: an action held k steps, gamma^k (article: 0.99)
+LEARNING_RATE = 2.69e-3       # Adam learning rate of the policy network (article: 1e-3)
 # What its code fixed: the env, the network, the device, the seed
 ENV_ID = 'MountainCar-v0'     # the Gymnasium env; 'MountainCarContinuous-v0': the Gaussian policy
 POLICY = 'mlp'                # 'mlp': feed-forward (4.2); 'lstm', 'cnn': recurrent, convolutional
@@ -60,10 +60,10 @@ DEVICE = 'auto'               # 'auto' (cpu; for POLICY='cnn', cuda if any), 'cp
 SEED = 0                      # seeds python, numpy, torch, the action sampler and the training envs
 # Why REINFORCE works here (README: How it works has the rest, each measured)
 ACTION_REPEAT = 8             # each action is held for this many env steps (article: 1)
-TRAIN_TIME_LIMIT = 5_000      # steps before a training episode is cut off; None: never (article)
-NUM_ENVS = 8                  # environments stepped side by side, one batched forward pass
+TRAIN_TIME_LIMIT = 2_000      # steps before a training episode is cut off; None: never (article)
+NUM_ENVS = 2                  # environments stepped side by side, one batched forward pass
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
-ENTROPY_COEF = 0.0483         # weight of the entropy bonus that keeps the policy exploring
+ENTROPY_COEF = 0.0421         # weight of the entropy bonus that keeps the policy exploring
 STOP_RETURN = -100.0          # stop once an evaluation averages at least this; None: never
 
 
@@ -71,18 +71,18 @@ STOP_RETURN = -100.0          # stop once an evaluation averages at least this; 
 # Still flags, edited and overridden as those above; a reader of the article need not touch them.
 
 # REINFORCE's other changes, each measured (README: How it works)
-EPISODES_PER_UPDATE = 4       # update once this many episodes have finished (the article: 1) ...
-UPDATE_STEPS = 512            # ... or once the finished ones hold this many env steps; None: no cap
+EPISODES_PER_UPDATE = 8       # update once this many episodes have finished (the article: 1) ...
+UPDATE_STEPS = 256            # ... or once the finished ones hold this many env steps; None: no cap
 BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of the cut; False: 0
 MAX_LAG = None                # learn only from steps sampled <= this many updates ago; None: all
-VALUE_LEARNING_RATE = 9.82e-4  # Adam learning rate of the value network
-VALUE_UPDATES = 1             # steps that fit the value network to each batch's returns
-LR_HALF_LIFE = None           # env steps in which the policy's learning rate halves; None: constant
-MAX_GRAD_NORM = None          # clip the policy gradient's norm to this before its step; None: never
-ADAM_BETA1 = 0.9              # Adam's beta_1 for both networks: how long its average of gradients is
+VALUE_LEARNING_RATE = 8.48e-3  # Adam learning rate of the value network
+VALUE_UPDATES = 2             # steps that fit the value network to each batch's returns
+LR_HALF_LIFE = 400_000        # env steps in which the policy's learning rate halves; None: constant
+MAX_GRAD_NORM = 2.0           # clip the policy gradient's norm to this before its step; None: never
+ADAM_BETA1 = 0.5              # Adam's beta_1 for both networks: how long its average of gradients is
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
 NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0, std 1
-POLICY_AVERAGE = 0.0821       # evaluate and save avg <- avg + this * (theta - avg); 1: theta itself
+POLICY_AVERAGE = 0.603        # evaluate and save avg <- avg + this * (theta - avg); 1: theta itself
 SUCCESS_GUARD = True          # True: a batch where no episode reached the goal trains only H(pi)
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
 HIDE_VELOCITY = False         # True: the networks see the position only (for POLICY='lstm')
@@ -90,7 +90,7 @@ INIT_STD = 1.0                # Gaussian policy (continuous actions): sigma befo
 
 # The run: threads, budgets, evaluations and the stop rule's details, seeds, files, the study
 THREADS = 2                   # CPU threads of PyTorch in an update (a run depends on it, as on SEED)
-VECTOR_ENV = True             # True: MountainCar-v0's cars as numpy arrays, all at once (same numbers)
+VECTOR_ENV = True             # True: MountainCar-v0's cars stepped by plumbing/envs.py (same numbers)
 MAX_ENV_STEPS = 20_000_000    # most environment steps of training
 MAX_TRAIN_SECONDS = 540.0     # most seconds of training, checked after each update (< 10 min)
 CONFIRM_EPISODES = 1000       # greedy episodes, on fresh seeds, that must confirm STOP_RETURN
@@ -108,8 +108,8 @@ PARAMS_PATH = 'params.pkl'    # tuned flags: written by FINETUNE, read by LOAD_P
 LOAD_PARAMS = False           # True: train with the tuned flags in PARAMS_PATH
 STORAGE = 'model/study.log'   # a path ending in .log: a journal file; or postgresql://user:pw@host/db
 STUDY_NAME = 'reinforce'      # the study's name in STORAGE (a rerun continues it)
-FINETUNE_STEPS = 1_000_000    # most env steps of training for each seed of a trial (to its stop)
-FINETUNE_SEEDS = 3            # training seeds per trial; its score is the mean over them
+FINETUNE_STEPS = 600_000      # most env steps of training for each seed of a trial (to its stop)
+FINETUNE_SEEDS = 5            # training seeds per trial; its score is the mean over them
 FINETUNE_SEED = 100           # the trials' first training seed (apart from SEED=0..4)
 HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker: run it again
 
@@ -117,32 +117,32 @@ HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker
 FLAGS = command_line.flag_names(globals())
 
 # The variants: another ENV_ID or POLICY was measured with other values of some flags, written
-# FLAG: (its value above, the variant's). A variant sets a flag only while its line above holds
-# the first value, so an edit of yours always wins; a run prints what set each flag.
-# What the Gaussian and the LSTM share: 4 envs, an update per 8 episodes or 1,024 env steps, each
-# action held for 4 steps, training episodes cut at 10,000, and the rates and gamma measured with them.
-FOUR_ENVS_HOLDING_4 = {'GAMMA': (0.998, 0.9964), 'LEARNING_RATE': (1.06e-3, 1.26e-3),
-                       'VALUE_LEARNING_RATE': (9.82e-4, 1.15e-3), 'ENTROPY_COEF': (0.0483, 0.0074),
-                       'POLICY_AVERAGE': (0.0821, 0.61), 'NUM_ENVS': (8, 4),
-                       'EPISODES_PER_UPDATE': (4, 8), 'UPDATE_STEPS': (512, 1024),
-                       'TRAIN_TIME_LIMIT': (5_000, 10_000), 'ACTION_REPEAT': (8, 4)}
+# FLAG: (its value above, the variant's). A variant sets a flag only while its line above holds the
+# first value, so an edit of yours always wins; a run prints what set each flag. All keep the study's
+# levers off; the CNN's 8 envs update per 4 episodes or 512 env steps, the others' 4 per 8 or 1,024.
+LEVERS_OFF = {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'MAX_GRAD_NORM': (2.0, None),
+              'LR_HALF_LIFE': (400_000, None)}
+EIGHT_ENVS = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.998), 'ENTROPY_COEF': (0.0421, 0.0483),
+              'POLICY_AVERAGE': (0.603, 0.0821), 'NUM_ENVS': (2, 8), 'EPISODES_PER_UPDATE': (8, 4),
+              'UPDATE_STEPS': (256, 512), 'TRAIN_TIME_LIMIT': (2_000, 5_000)}
+FOUR_ENVS_HOLDING_4 = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.9964), 'LEARNING_RATE': (2.69e-3, 1.26e-3),
+                       'VALUE_LEARNING_RATE': (8.48e-3, 1.15e-3), 'ENTROPY_COEF': (0.0421, 0.0074),
+                       'POLICY_AVERAGE': (0.603, 0.61), 'NUM_ENVS': (2, 4), 'UPDATE_STEPS': (256, 1024),
+                       'TRAIN_TIME_LIMIT': (2_000, 10_000), 'ACTION_REPEAT': (8, 4)}
 VARIANTS = {
     # the Gaussian: its rewards are not all -1 (an energy cost, +100 at the flag), so no
     # evaluation may give up; it stops at a confirmed 93, above the env's threshold of 90
-    ('ENV_ID', 'MountainCarContinuous-v0'): {**FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 1),
-                                             'STOP_RETURN': (-100.0, 93.0),
-                                             'CONFIRM_EPISODES': (1000, 500),
-                                             'EVAL_GIVE_UP': (True, False)},
-    # the LSTM: smaller steps, a bigger entropy bonus, bigger batches (at the MLP's, it collapsed);
-    # a stop at -105, confirmed on 500 episodes, within 20 minutes
-    ('POLICY', 'lstm'): {**FOUR_ENVS_HOLDING_4, 'LEARNING_RATE': (1.06e-3, 6e-4),
-                         'ENTROPY_COEF': (0.0483, 0.02), 'EPISODES_PER_UPDATE': (4, 16),
-                         'UPDATE_STEPS': (512, 4096), 'STOP_RETURN': (-100.0, -105.0),
+    ('ENV_ID', 'MountainCarContinuous-v0'): {
+        **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 1), 'STOP_RETURN': (-100.0, 93.0),
+        'CONFIRM_EPISODES': (1000, 500), 'EVAL_GIVE_UP': (True, False)},
+    # the LSTM: smaller steps, more entropy, bigger batches; a stop at -105 (500 episodes), in 20 min
+    ('POLICY', 'lstm'): {**FOUR_ENVS_HOLDING_4, 'LEARNING_RATE': (2.69e-3, 6e-4),
+                         'ENTROPY_COEF': (0.0421, 0.02), 'EPISODES_PER_UPDATE': (8, 16),
+                         'UPDATE_STEPS': (256, 4096), 'STOP_RETURN': (-100.0, -105.0),
                          'CONFIRM_EPISODES': (1000, 500), 'MAX_TRAIN_SECONDS': (540.0, 1200.0)},
-    # the CNN: the MLP's flags with smaller learning rates; a stop at -105, confirmed on 500
-    # episodes, within 6M env steps (its seconds stay a safety cap), the same on any machine
-    ('POLICY', 'cnn'): {'LEARNING_RATE': (1.06e-3, 5e-4), 'VALUE_LEARNING_RATE': (9.82e-4, 5e-4),
-                        'STOP_RETURN': (-100.0, -105.0), 'CONFIRM_EPISODES': (1000, 500),
+    # the CNN: smaller learning rates; a stop at -105 (500 episodes), within 6M env steps on any machine
+    ('POLICY', 'cnn'): {**EIGHT_ENVS, 'LEARNING_RATE': (2.69e-3, 5e-4), 'STOP_RETURN': (-100.0, -105.0),
+                        'VALUE_LEARNING_RATE': (8.48e-3, 5e-4), 'CONFIRM_EPISODES': (1000, 500),
                         'MAX_ENV_STEPS': (20_000_000, 6_000_000)},
 }
 

@@ -19,6 +19,10 @@ from time_to_solve import int_list_arg, main, raw_steps_per_second, solve_one  #
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
 # The flags the variants share (main.FOUR_ENVS_HOLDING_4), each action held for 4 steps
 VARIANTS_SHARED = [f'{name}={value}' for name, (_, value) in main.FOUR_ENVS_HOLDING_4.items()]
+# The best trial of the study whose score was the greedy mean after 2 x 500,000 env steps: 8 envs,
+# the levers off (main.EIGHT_ENVS), and its learning rates
+GREEDY_MEAN_BEST = [*(f'{name}={value}' for name, (_, value) in main.EIGHT_ENVS.items()),
+                    'LEARNING_RATE=1.06e-3', 'VALUE_LEARNING_RATE=9.82e-4']
 # The same acting at every step, with a stop at -105 confirmed on 500 episodes
 VARIANTS_SHARED_EVERY_STEP = [*VARIANTS_SHARED, 'ACTION_REPEAT=1', 'STOP_RETURN=-105',
                               'CONFIRM_EPISODES=500']
@@ -44,7 +48,7 @@ VARIANTS = [
     ("the article's gamma", ['GAMMA=0.99']),
     ('gamma 0.999', ['GAMMA=0.999']),
     ("a cut episode's return ends with 0, not V(s_T)", ['BOOTSTRAP_CUT=False']),
-    ('4 episodes per update, however many steps', ['UPDATE_STEPS=None']),
+    ('8 episodes per update, however many steps', ['UPDATE_STEPS=None']),
     ('batches without a success update pi too', ['SUCCESS_GUARD=False']),
     ('the trained weights evaluated and saved, not their average', ['POLICY_AVERAGE=1']),
     ('confirmation on 100 episodes, not 1,000', ['CONFIRM_EPISODES=100']),
@@ -58,6 +62,13 @@ VARIANTS = [
     ('a new action at every step (the article)', ['ACTION_REPEAT=1']),
     ('each action held for 2 steps', ['ACTION_REPEAT=2']),
     ('each action held for 4 steps', ['ACTION_REPEAT=4']),
+    ('one fitting step of the baseline a batch', ['VALUE_UPDATES=1']),
+    ('a constant learning rate', ['LR_HALF_LIFE=None']),
+    ('no clipping of the gradient', ['MAX_GRAD_NORM=None']),
+    ("Adam's default beta_1", ['ADAM_BETA1=0.9']),
+    ('8 envs, an update per 4 episodes or 512 steps',
+     ['NUM_ENVS=8', 'EPISODES_PER_UPDATE=4', 'UPDATE_STEPS=512']),
+    ("the greedy-mean study's best (model/study-greedy-mean.log)", GREEDY_MEAN_BEST),
     ("the variants' shared flags, each action held for 4 steps", VARIANTS_SHARED),
     ("the variants' shared flags, acting at every step", VARIANTS_SHARED_EVERY_STEP),
     ('flags set by hand, acting at every step', HAND_SET),

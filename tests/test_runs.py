@@ -38,14 +38,14 @@ def test_same_seed_same_run(tiny):
 
 def test_the_default_run_learns():
     """The default flags, SEED=0: a validation evaluation at the env's threshold (-110) within
-    500,000 env steps (here, the first comes at 300,409; SEED=0..4's at 250,325 .. 400,271). A
+    300,000 env steps (here, the first comes at 200,238; SEED=0..4's at 150,080 .. 200,293). A
     change that breaks learning fails here, in seconds."""
-    config = main.parse_flags(['MAX_ENV_STEPS=500000', 'SAVE_VIDEO=False'])
+    config = main.parse_flags(['MAX_ENV_STEPS=300000', 'SAVE_VIDEO=False'])
     trainer = main.build_trainer(config, torch.device('cpu'))
     trainer.train(config['TRAINING_EPISODES'], config['MAX_ENV_STEPS'], 1e9, save_model=False, quiet=True)
     trainer.envs.close()
     reached = [r['env_steps'] for r in trainer.history if r['complete'] and r['mean'] >= -110]
-    assert reached and reached[0] <= 500_000, [(r['env_steps'], r['mean']) for r in trainer.history]
+    assert reached and reached[0] <= 300_000, [(r['env_steps'], r['mean']) for r in trainer.history]
 
 
 def test_evaluations_do_not_touch_the_learning(tiny):

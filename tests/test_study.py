@@ -314,6 +314,7 @@ def test_the_shipped_params_are_the_best_trial_of_the_shipped_study():
     study = load_study(os.path.join(ROOT, 'model', 'study.log'))
     best = studies.best_trial(study)
     assert best.user_attrs['unsolved_seeds'] == 0          # every seed went on to a confirmed -100
-    assert len(counted_trials(study)) == 40 and all(t.state.is_finished() for t in study.trials)
+    # FINETUNE_TRIALS=40, and one queued by hand after them: the best's flags as main.py's lines write them
+    assert len(counted_trials(study)) == 41 and all(t.state.is_finished() for t in study.trials)
     shipped = main.load_params(os.path.join(ROOT, 'params.pkl'), main.parse_flags([]))
     assert shipped == best.params and set(shipped) == set(main.Optimizer.SEARCH_SPACE)
