@@ -5,8 +5,8 @@
 
 Each measurement runs in a fresh subprocess (so peak RSS is its own), one after another:
   raw      gymnasium's MountainCar-v0 with random actions: the ceiling (every "x raw" is of it)
-  vector   MountainCarVector (VECTOR_ENV, plumbing/envs.py) with random actions: its 8 cars, each action
-           held for 8 env steps, as the defaults step them: the ceiling of the default collection
+  vector   MountainCarVector (VECTOR_ENV, plumbing/envs.py) with random actions: NUM_ENVS cars, each action
+           held for ACTION_REPEAT env steps, as the defaults step them: the ceiling of the default collection
   ours     main.py's training (collection and updates), default flags, --steps env steps
            (--repeats runs, each between two raw ones: see the ratio line)
   THREADS=1  the same with one thread in the update (collection always runs on one)
@@ -63,7 +63,7 @@ def worker_vector(steps, extra=(), seed=0):
             envs.reset_one(i)
         if done >= steps:
             break
-    return {'steps': done, 'seconds': time.perf_counter() - start}
+    return {'steps': done, 'seconds': time.perf_counter() - start, 'cars': len(envs)}
 
 
 def worker_ours(steps, extra=()):
@@ -144,7 +144,7 @@ def main_benchmark():
     ours_common, article_common = measure('ours', args.common_steps), measure('article', args.common_steps)
     rows = [
         ('raw env, random actions', median_run(raws)),
-        ('vector env (VECTOR_ENV), 8 cars, random actions', vector),
+        (f'vector env (VECTOR_ENV), {vector["cars"]} cars, random actions', vector),
         (f'main.py training, {args.steps:,} steps', median_run(ours_runs)),
         (f'main.py training, THREADS=1, {args.steps:,} steps', median_run(one_thread_runs)),
         (f'main.py training, first {args.common_steps:,} steps', ours_common),
