@@ -82,7 +82,7 @@ def test_where_time_goes_runs(tmp_path):
     assert len(parts) == 3 and all(float(v) > 0 for v in parts.values()), out.stdout
     assert len(re.findall(r'^update, us per batch step, THREADS=\d: +[\d.]+$', out.stdout,
                           re.MULTILINE)) == 2
-    assert len(re.findall(r'^update of a late batch \(4 episodes of 14 rows\), ms, THREADS=\d: +[\d.]+$',
+    assert len(re.findall(r"^update of a late batch \(\d+ episodes of 14 rows\), ms, THREADS=\d: +[\d.]+$",
                           out.stdout, re.MULTILINE)) == 2
     assert list(tmp_path.iterdir()) == []
 

@@ -178,7 +178,7 @@ def test_entropy_term_is_the_mean_entropy():
 
 
 def test_advantages_subtract_the_baseline_and_normalize(tiny):
-    config = main.parse_flags(tiny)
+    config = main.parse_flags([*tiny, 'VALUE_UPDATES=1'])    # the gradient left is the first step's
     trainer = main.build_trainer(config, torch.device('cpu'))
     observations = torch.randn(64, 2) * torch.tensor([0.5, 0.03]) + torch.tensor([-0.5, 0.0])
     returns = -torch.arange(64, dtype=torch.float32)
@@ -340,7 +340,8 @@ def test_value_updates_are_that_many_adam_steps_of_the_fit_on_one_batch(tiny, k)
     rng = np.random.default_rng(0)
     episodes = [episode(40, True, rng), episode(60, False, rng)]
     twin = copy.deepcopy(trainer.value_network)
-    adam = torch.optim.Adam(twin.parameters(), lr=trainer.config['VALUE_LEARNING_RATE'])
+    adam = torch.optim.Adam(twin.parameters(), lr=trainer.config['VALUE_LEARNING_RATE'],
+                            betas=(trainer.config['ADAM_BETA1'], 0.999))
     states = torch.from_numpy(np.concatenate([e.observations for e in episodes]))
     returns = torch.from_numpy(np.concatenate([main.compute_discounted_rewards(
         e.rewards.tolist(), trainer.gamma) for e in episodes])) / trainer.config['RETURN_SCALE']

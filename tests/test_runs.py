@@ -185,6 +185,9 @@ def test_resume_loads_weights_and_optimizer(tiny, tmp_path):
 
 
 def test_resume_trains_with_the_learning_rates_of_the_flags(tiny, tmp_path):
+    # constant rates: with LR_HALF_LIFE, each update halves the flag's rate by the env steps so far
+    # (test_the_policy_learning_rate_halves_every_lr_half_life_env_steps)
+    tiny = [*tiny, 'LR_HALF_LIFE=None']
     trainer = tiny_trainer(tiny)
     path = str(tmp_path / 'm.pth')
     trainer.save_checkpoint(path)
