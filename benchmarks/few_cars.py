@@ -11,31 +11,22 @@ microseconds per call and env steps per second: where floats stop being sooner i
 import argparse
 import os
 import sys
-import time
-
-import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 import main  # noqa: E402
 from plumbing import envs  # noqa: E402
+from throughput import worker_vector  # noqa: E402
 
 
 def seconds_per_call(n, calls, few_cars):
-    """Steps n cars `calls` times with FEW_CARS set to few_cars; returns (seconds, env steps)."""
+    """Steps n cars about `calls` times with FEW_CARS set to few_cars: throughput.py's vector
+    worker; returns (seconds per call, env steps per second)."""
     saved, envs.FEW_CARS = envs.FEW_CARS, few_cars
     try:
-        cars = envs.MountainCarVector(n, main.TRAIN_TIME_LIMIT, main.ACTION_REPEAT)
-        cars.reset(range(n))
-        actions = np.random.default_rng(0).integers(0, 3, (calls, n))
-        env_steps, start = 0, time.perf_counter()
-        for row in actions:
-            _, _, terminated, truncated, steps = cars.step(row)
-            env_steps += int(steps.sum())
-            for i in np.flatnonzero(terminated | truncated):
-                cars.reset_one(i)
-        return time.perf_counter() - start, env_steps
+        run = worker_vector(calls * n * main.ACTION_REPEAT, cars=n)
     finally:
         envs.FEW_CARS = saved
+    return run['seconds'] / run['calls'], run['steps'] / run['seconds']
 
 
 def main_benchmark(argv):
@@ -50,7 +41,7 @@ def main_benchmark(argv):
     for n in (int(c) for c in args.cars.split(',')):
         arrays = seconds_per_call(n, args.calls, few_cars=0)
         floats = seconds_per_call(n, args.calls, few_cars=n)
-        row = [f"{s / args.calls * 1e6:.1f} | {steps / s:,.0f}" for s, steps in (arrays, floats)]
+        row = [f"{s * 1e6:.1f} | {rate:,.0f}" for s, rate in (arrays, floats)]
         print(f"{n} | {row[0]} | {row[1]} | {arrays[0] / floats[0]:.2f}x")
 
 

@@ -48,22 +48,24 @@ def worker_raw(steps, extra=(), seed=0):
     return {'steps': steps, 'seconds': time.perf_counter() - start}
 
 
-def worker_vector(steps, extra=(), seed=0):
+def worker_vector(steps, extra=(), seed=0, cars=None):
+    """The vector env's cars (the defaults' NUM_ENVS) stepped with random actions until `steps`
+    env steps, as the defaults step them (benchmarks/few_cars.py times other numbers of cars)."""
     import numpy as np
     import main
     from plumbing.envs import MountainCarVector
-    envs = MountainCarVector(main.NUM_ENVS, main.TRAIN_TIME_LIMIT, main.ACTION_REPEAT)
+    envs = MountainCarVector(cars or main.NUM_ENVS, main.TRAIN_TIME_LIMIT, main.ACTION_REPEAT)
     envs.reset(range(len(envs)))
     actions = np.random.default_rng(seed).integers(0, 3, (steps // len(envs) + 1, len(envs)))
-    done, start = 0, time.perf_counter()
+    done, calls, start = 0, 0, time.perf_counter()
     for row in actions:
         _, _, terminated, truncated, env_steps = envs.step(row)
-        done += int(env_steps.sum())
+        done, calls = done + int(env_steps.sum()), calls + 1
         for i in np.flatnonzero(terminated | truncated):
             envs.reset_one(i)
         if done >= steps:
             break
-    return {'steps': done, 'seconds': time.perf_counter() - start, 'cars': len(envs)}
+    return {'steps': done, 'seconds': time.perf_counter() - start, 'cars': len(envs), 'calls': calls}
 
 
 def worker_ours(steps, extra=()):
