@@ -215,9 +215,15 @@ class MountainCarVector:
         actions = np.asarray(actions)
         if len(which) <= FEW_CARS:
             cars = [self.step_one(i, action) for i, action in zip(which.tolist(), actions.tolist())]
-            position, velocity, terminated, truncated, env_steps = (np.array(x) for x in zip(*cars))
-            return (np.stack([position, velocity], axis=1).astype(np.float32),
-                    -env_steps.astype(np.float64), terminated, truncated, env_steps)
+            terminated, truncated, env_steps = (np.array(x) for x in zip(*cars))
+        else:
+            terminated, truncated, env_steps = self.step_arrays(which, actions)
+        # every env step's reward is -1
+        return self.observations(which), -env_steps.astype(np.float64), terminated, truncated, env_steps
+
+    def step_arrays(self, which, actions):
+        """One step of the agent for cars `which`, all at once in numpy arrays: their terminated,
+        truncated and env steps (their positions, velocities and step counts stored)."""
         position, velocity = self.position[which], self.velocity[which]
         elapsed = self.elapsed_steps[which]
         running = np.ones(len(which), dtype=bool)      # cars whose episode has not ended
@@ -236,12 +242,10 @@ class MountainCarVector:
             if not running.any():
                 break
         self.position[which], self.velocity[which], self.elapsed_steps[which] = position, velocity, elapsed
-        # every env step's reward is -1
-        return self.observations(which), -env_steps.astype(np.float64), terminated, truncated, env_steps
+        return terminated, truncated, env_steps
 
     def step_one(self, i, action):
-        """One step of the agent for car i in Python floats: its position, velocity, terminated,
-        truncated and env steps. With car_step_one, the same bits as in arrays."""
+        """The same for car i alone, in Python floats (car_step_one: the same bits as in arrays)."""
         position, velocity = float(self.position[i]), float(self.velocity[i])
         elapsed, env_steps = int(self.elapsed_steps[i]), 0
         terminated = truncated = False
@@ -250,7 +254,7 @@ class MountainCarVector:
             env_steps, elapsed = env_steps + 1, elapsed + 1
             truncated = self.time_limit is not None and elapsed >= self.time_limit
         self.position[i], self.velocity[i], self.elapsed_steps[i] = position, velocity, elapsed
-        return position, velocity, terminated, truncated, env_steps
+        return terminated, truncated, env_steps
 
     def state(self, i):
         """The dict env_state gives for a gymnasium env: a checkpoint holds the same either way."""
@@ -300,9 +304,8 @@ def car_step(car, position, velocity, action):
     gymnasium calls math.cos: the same bits on this project's machine (tests/test_envs.py checks
     3,000 states); a platform whose numpy rounds a cosine otherwise fails that test."""
     velocity = velocity + ((action - 1) * car.force + np.cos(3 * position) * (-car.gravity))
-    # np.minimum(np.maximum(x, low), high): the bits of np.clip, in half its time on a few cars
-    velocity = np.minimum(np.maximum(velocity, -car.max_speed), car.max_speed)
-    position = np.minimum(np.maximum(position + velocity, car.min_position), car.max_position)
+    velocity = np.clip(velocity, -car.max_speed, car.max_speed)
+    position = np.clip(position + velocity, car.min_position, car.max_position)
     velocity = np.where((position == car.min_position) & (velocity < 0), 0.0, velocity)
     return position, velocity, (position >= car.goal_position) & (velocity >= car.goal_velocity)
 
