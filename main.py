@@ -61,7 +61,7 @@ SEED = 0                      # seeds python, numpy, torch, the action sampler a
 # Why REINFORCE works here (README: How it works has the rest, each measured)
 ACTION_REPEAT = 8             # each action is held for this many env steps (article: 1)
 TRAIN_TIME_LIMIT = 2_000      # steps before a training episode is cut off; None: never (article)
-NUM_ENVS = 2                  # environments stepped side by side, one batched forward pass
+NUM_ENVS = 4                  # environments stepped side by side, one batched forward pass
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
 ENTROPY_COEF = 0.0421         # weight of the entropy bonus that keeps the policy exploring
 STOP_RETURN = -100.0          # stop once an evaluation averages at least this; None: never
@@ -123,11 +123,11 @@ FLAGS = command_line.flag_names(globals())
 LEVERS_OFF = {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'MAX_GRAD_NORM': (2.0, None),
               'LR_HALF_LIFE': (400_000, None)}
 EIGHT_ENVS = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.998), 'ENTROPY_COEF': (0.0421, 0.0483),
-              'POLICY_AVERAGE': (0.603, 0.0821), 'NUM_ENVS': (2, 8), 'EPISODES_PER_UPDATE': (8, 4),
+              'POLICY_AVERAGE': (0.603, 0.0821), 'NUM_ENVS': (4, 8), 'EPISODES_PER_UPDATE': (8, 4),
               'UPDATE_STEPS': (256, 512), 'TRAIN_TIME_LIMIT': (2_000, 5_000)}
 FOUR_ENVS_HOLDING_4 = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.9964), 'LEARNING_RATE': (2.69e-3, 1.26e-3),
                        'VALUE_LEARNING_RATE': (8.48e-3, 1.15e-3), 'ENTROPY_COEF': (0.0421, 0.0074),
-                       'POLICY_AVERAGE': (0.603, 0.61), 'NUM_ENVS': (2, 4), 'UPDATE_STEPS': (256, 1024),
+                       'POLICY_AVERAGE': (0.603, 0.61), 'UPDATE_STEPS': (256, 1024),
                        'TRAIN_TIME_LIMIT': (2_000, 10_000), 'ACTION_REPEAT': (8, 4)}
 VARIANTS = {
     # the Gaussian: its rewards are not all -1 (an energy cost, +100 at the flag), so no

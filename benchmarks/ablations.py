@@ -68,6 +68,7 @@ VARIANTS = [
     ("Adam's default beta_1", ['ADAM_BETA1=0.9']),
     ('8 envs, an update per 4 episodes or 512 steps',
      ['NUM_ENVS=8', 'EPISODES_PER_UPDATE=4', 'UPDATE_STEPS=512']),
+    ("2 envs (the study's best trial)", ['NUM_ENVS=2']),
     ("the greedy-mean study's best (model/study-greedy-mean.log)", GREEDY_MEAN_BEST),
     ("the variants' shared flags, each action held for 4 steps", VARIANTS_SHARED),
     ("the variants' shared flags, acting at every step", VARIANTS_SHARED_EVERY_STEP),

@@ -37,8 +37,9 @@ def open_training_log(config, resume_at_step=None):
 
 class TrainingLog:
     """LOG_PATH (model/training_log.csv): a row per update, and CURVE_PATH, the learning curve
-    drawn from the rows at every checkpoint (at most every CURVE_SECONDS) and at the end. A
-    resumed run keeps the rows up to its checkpoint and appends to them."""
+    drawn from the rows at the first checkpoint CURVE_SECONDS after the last drawing (or the
+    start), and at the end: a run shorter than that draws it once. A resumed run keeps the rows
+    up to its checkpoint and appends to them."""
     COLUMNS = ('env_steps', 'episodes', 'updates', 'seconds', 'return', 'length', 'success',
                'entropy', 'value_loss', 'explained_variance', 'lag',
                'eval_mean', 'eval_std', 'eval_success', 'eval_complete')
@@ -52,7 +53,7 @@ class TrainingLog:
         atomic_write(path, lambda f: f.write(csv_text(self.COLUMNS, self.rows).encode()))
         self.file = open(path, 'a', newline='', encoding='utf-8')
         self.writer = csv.DictWriter(self.file, self.COLUMNS)
-        self.drawn_at = 0.0
+        self.drawn_at = time.perf_counter()   # not at the first checkpoint: 1.3 s of a short run
 
     def add_update(self, trainer, episodes, stats, seconds, result):
         """The row of the update the trainer has just made on episodes (result: the evaluation

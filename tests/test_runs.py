@@ -645,6 +645,23 @@ def test_the_learning_curve_is_a_real_image(tiny, tmp_path):
     assert image.shape[0] > 400 and image.shape[1] > 400 and image.std() > 10   # a drawing, not blank
 
 
+def test_the_curve_is_drawn_once_curve_seconds_have_passed_and_at_the_end(tmp_path, monkeypatch):
+    # a drawing costs ~1 s (the first imports matplotlib): a run shorter than CURVE_SECONDS
+    # draws once, at the end, not at its first checkpoint as well
+    drawn = []
+    monkeypatch.setattr('plumbing.training_log.draw_learning_curve', lambda rows, *_: drawn.append(len(rows)))
+    log = TrainingLog(str(tmp_path / 'log.csv'), str(tmp_path / 'curve.png'), 'MountainCar-v0')
+    log.add({'env_steps': 100, 'seconds': 0.5})
+    log.save()                                    # a checkpoint, seconds after the start
+    assert drawn == []
+    log.drawn_at -= TrainingLog.CURVE_SECONDS     # as if CURVE_SECONDS had passed
+    log.add({'env_steps': 200, 'seconds': 31.0})
+    log.save()
+    assert drawn == [2]
+    log.close()                                   # the end of the run
+    assert drawn == [2, 2]
+
+
 def test_the_progress_output_is_plain_lines_when_not_a_terminal(tiny, tmp_path):
     result = run_main([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
