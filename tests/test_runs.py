@@ -38,7 +38,7 @@ def test_same_seed_same_run(tiny):
 
 def test_the_default_run_learns():
     """The default flags, SEED=0: a validation evaluation at the env's threshold (-110) within
-    300,000 env steps (here, the first comes at 200,238; SEED=0..4's at 150,080 .. 200,293). A
+    300,000 env steps (here, the first comes at 150,279; SEED=0..4's at 50,127 .. 200,043). A
     change that breaks learning fails here, in seconds."""
     config = main.parse_flags(['MAX_ENV_STEPS=300000', 'SAVE_VIDEO=False'])
     trainer = main.build_trainer(config, torch.device('cpu'))
