@@ -659,8 +659,8 @@ class REINFORCE:
 
     def load_checkpoint(self, path):
         """RESUME=True: the run saved at path, to go on exactly where it stopped (the article's
-        __init__ loaded MODEL_PATH whenever it existed: every run went on from the last)."""
-        checkpoints.load(self, path, Episode)
+        __init__ loaded MODEL_PATH whenever it existed); returns the flags not as it was trained."""
+        return checkpoints.load(self, path, Episode)
 
 
 # %% Evaluation and the video: the standard env (200-step limit, its own reward), greedy actions
@@ -812,7 +812,7 @@ def choose_hyperparameters(config, tuned_params=None):
 
 def load_params(path, config):
     """The tuned flags in the params file at path, checked as flags are (plumbing/files.py)."""
-    return files.load_params(path, config, check_flags)
+    return files.load_params(path, config, check_flags, Optimizer.SEARCH_SPACE)
 
 
 # %% 4.5 Running the training process: the device, the env, the networks, the trainer
@@ -906,7 +906,7 @@ def run(config):
         print(line)
     device, why = choose_device(config['DEVICE'], config['POLICY'])
     print(f"Device: {device} ({why})")
-    preflight.check_before_any_work(config, check_flags, build_networks, make_env)
+    preflight.check_before_any_work(config, load_params, build_networks, make_env, build_trainer)
     tuned = None
     if config['FINETUNE']:
         tuned = Optimizer(config, device).optimize(config['FINETUNE_TRIALS'])
@@ -932,8 +932,8 @@ def train_policy(config, device, summary):
     """A REINFORCE run (or the rest of one, RESUME=True); returns the policy it trained."""
     trainer = build_trainer(config, device)
     if config['RESUME']:
-        trainer.load_checkpoint(config['MODEL_PATH'])
-        print(f"Resuming from {config['MODEL_PATH']}: {trainer.episode:,} episodes, {trainer.env_steps:,} steps")
+        changed = trainer.load_checkpoint(config['MODEL_PATH'])     # the flags not as it was trained
+        print(progress.resuming_line(config['MODEL_PATH'], trainer, changed))
     print(progress.training_line(config))
     started, steps_before = time.perf_counter(), trainer.env_steps
     with training_log.open_training_log(config, trainer.env_steps if config['RESUME'] else None) as log:

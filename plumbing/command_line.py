@@ -7,11 +7,10 @@ sets a flag only while the flag's line still holds the value the variant was wri
 an edit of main.py always wins over a variant; the run prints every flag that is not as main.py's
 lines set it, and what set it.
 """
+import math
 import os
 import re
 import sys
-
-import gymnasium as gym
 
 from plumbing.errors import UsageError
 
@@ -26,6 +25,14 @@ ENV_IDS = ('MountainCar-v0', 'MountainCarContinuous-v0')
 # Seeds VALIDATION_SEED, VALIDATION_SEED + 1, ... up to this many: a run's evaluations draw
 # fresh ones each time (a 20M-step run uses under 100,000), and no other range may start in it.
 VALIDATION_SEEDS = 1_000_000
+# The longest hold of an action (ACTION_REPEAT): a whole episode of either env (999 env steps).
+LONGEST_HOLD = 1000
+# numpy's global generator takes seeds below 2^32 (np.random.seed)
+SEED_LIMIT = 2 ** 32
+# More PyTorch threads than this in an update of these small networks only wait on each other.
+MOST_THREADS = 64
+# Fitting steps of the baseline on one batch (VALUE_UPDATES): past this, an update is only slow.
+MOST_VALUE_UPDATES = 100
 
 
 def flag_names(namespace):
@@ -163,6 +170,9 @@ def check_config(config, search_space):
     def require(ok, message):
         if not ok:
             raise UsageError(message)
+    for name, value in config.items():     # NaN passes no comparison, and inf no budget
+        require(not isinstance(value, float) or math.isfinite(value),
+                f"{name}={value}: must be a finite number")
     require(config['RENDER_MODE'] in RENDER_MODES,
             f"RENDER_MODE={config['RENDER_MODE']}: use None or 'human'")
     require(config['DEVICE'] in DEVICES, f"DEVICE={config['DEVICE']}: use one of {', '.join(DEVICES)}")
@@ -171,6 +181,8 @@ def check_config(config, search_space):
             f"POLICY_AVERAGE={config['POLICY_AVERAGE']}: must be in (0, 1]")
     for name in ('LEARNING_RATE', 'VALUE_LEARNING_RATE', 'RETURN_SCALE'):
         require(config[name] > 0, f"{name}={config[name]}: must be > 0")
+    require(config['VALUE_UPDATES'] <= MOST_VALUE_UPDATES,
+            f"VALUE_UPDATES={config['VALUE_UPDATES']}: must be at most {MOST_VALUE_UPDATES}")
     for name in ('THREADS', 'NUM_ENVS', 'EPISODES_PER_UPDATE', 'ACTION_REPEAT', 'EVAL_EPISODES',
                  'VALUE_UPDATES', 'CONFIRM_EPISODES', 'EVAL_INTERVAL', 'HIDDEN_DIM', 'TRAINING_EPISODES',
                  'MAX_ENV_STEPS', 'FINETUNE_TRIALS', 'FINETUNE_STEPS', 'FINETUNE_SEEDS'):
@@ -188,17 +200,18 @@ def check_config(config, search_space):
             f"UPDATE_STEPS={config['UPDATE_STEPS']}: must be at least 1, or None")
     require(config['MAX_LAG'] is None or config['MAX_LAG'] >= 0,
             f"MAX_LAG={config['MAX_LAG']}: must be at least 0 (0: this policy's steps only), or None")
-    require(config['SEED'] >= 0, f"SEED={config['SEED']}: must be >= 0")
-    require(config['FINETUNE_SEED'] >= 0, f"FINETUNE_SEED={config['FINETUNE_SEED']}: must be >= 0")
+    require(config['ACTION_REPEAT'] <= LONGEST_HOLD,
+            f"ACTION_REPEAT={config['ACTION_REPEAT']}: must be at most {LONGEST_HOLD:,} (a whole episode)")
+    require(config['THREADS'] <= MOST_THREADS, f"THREADS={config['THREADS']}: must be at most {MOST_THREADS}")
+    for name in ('SEED', 'FINETUNE_SEED'):
+        require(0 <= config[name] < SEED_LIMIT, f"{name}={config[name]}: must be in 0 .. 2^32 - 1")
+    for name in ('VALIDATION_SEED', 'TEST_SEED'):
+        require(config[name] >= 0, f"{name}={config[name]}: must be >= 0")
     require(config['HEARTBEAT_SECONDS'] > 0,
             f"HEARTBEAT_SECONDS={config['HEARTBEAT_SECONDS']}: must be > 0")
     require(config['STORAGE'].endswith('.log') or '://' in config['STORAGE'],
             f"STORAGE={hide_password(config['STORAGE'])}: use a path ending in .log (a journal file) "
             "or a database URL such as postgresql://user:password@host/db")
-    try:
-        gym.spec(config['ENV_ID'])
-    except gym.error.Error:
-        raise UsageError(f"ENV_ID={config['ENV_ID']}: not a registered Gymnasium env") from None
     require(config['ENV_ID'] in ENV_IDS, f"ENV_ID={config['ENV_ID']}: use one of {', '.join(ENV_IDS)}")
     require(not config['EVAL_GIVE_UP'] or config['ENV_ID'] == 'MountainCar-v0',
             "EVAL_GIVE_UP=True needs MountainCar-v0, where every reward is -1; use EVAL_GIVE_UP=False")

@@ -92,9 +92,37 @@ def process_running(pid):
 # --- paths checked before any work -----------------------------------------------------------
 
 def check_path(flag, path):
-    """Refuses a path that names a folder: a file is wanted there."""
+    """Refuses a path that names a folder, or anything else that exists and is not a regular file
+    (a device such as /dev/null, a FIFO, a socket): a file is wanted there, and a whole-or-nothing
+    write would rename its temporary file over whatever is there."""
+    if not path or path.endswith(os.sep) or '\0' in path:
+        raise UsageError(f"{flag}={path!r}: not the path of a file; give one, e.g. {flag}=model/name")
     if os.path.isdir(path):
         raise UsageError(f"{flag}={path}: is a folder; give the path of a file (in it, or elsewhere)")
+    if len(os.fsencode(os.path.basename(path))) + LONGEST_SUFFIX > NAME_MAX:
+        raise UsageError(f"{flag}={path}: its file name is too long for the files written beside "
+                         f"it; give a name of at most {NAME_MAX - LONGEST_SUFFIX} bytes")
+    if os.path.exists(path) and not os.path.isfile(path):
+        raise UsageError(f"{flag}={path}: is not a regular file (a device, a FIFO or a socket); "
+                         f"give the path of a file")
+
+
+# The longest name a file system here takes, and what a write adds to the name of the file it
+# writes beside it (atomic_write's '.NAME.tmp<pid>', the lock's '.NAME.holder')
+NAME_MAX = 255
+LONGEST_SUFFIX = len('..tmp4194304') + 1
+
+
+# What write_video writes: imageio's GIF, or ffmpeg's H.264 in one of these containers.
+VIDEO_SUFFIXES = ('.mp4', '.mov', '.mkv', '.avi', '.gif')
+
+
+def check_video_path(path):
+    """Refuses a VIDEO_PATH that write_video cannot encode (ffmpeg's H.264 fits no .webm), before
+    a run trains for minutes and then fails at its last step."""
+    if not path.lower().endswith(VIDEO_SUFFIXES):
+        raise UsageError(f"VIDEO_PATH={path}: a video is written as {', '.join(VIDEO_SUFFIXES)}; "
+                         "give a path ending in one of them")
 
 
 def check_writable(flag, path):
@@ -171,23 +199,24 @@ class RefuseEveryClass(pickle.Unpickler):
         raise pickle.UnpicklingError(f"refused to load {module}.{name}")
 
 
-def load_params(path, config, check_config):
+def load_params(path, config, check_config, tuned_flags):
     """The tuned flags in a params file, e.g. {'LEARNING_RATE': 0.001, 'NUM_ENVS': 8}, checked
-    against config: each must be a flag, of the flag's type, and pass check_config."""
+    against config: each must be one of tuned_flags (the study's), of the flag's type, and pass
+    check_config."""
     if not os.path.isfile(path):
         raise UsageError(f"PARAMS_PATH={path}: no such file; write one with FINETUNE=True")
     try:
         with open(path, 'rb') as f:
             params = RefuseEveryClass(f).load()
     except Exception as e:
-        raise UsageError(f"PARAMS_PATH={path}: not a params file ({e})") from None
+        raise UsageError(f"PARAMS_PATH={path}: not a params file ({type(e).__name__})") from None
     if not isinstance(params, dict):
         raise UsageError(f"PARAMS_PATH={path}: expected a dict of flag names and values")
     for name, value in params.items():
-        kind = OPTIONAL_FLAGS.get(name, type(config.get(name)))
-        if kind not in (int, float):
-            raise UsageError(f"PARAMS_PATH={path}: {name!r} is not a numeric flag (a params file "
-                             "maps flag names to values; write a new one with FINETUNE=True)")
+        if name not in tuned_flags:
+            raise UsageError(f"PARAMS_PATH={path}: {name!r} is not one of the study's flags (a "
+                             "params file maps them to values; write a new one with FINETUNE=True)")
+        kind = OPTIONAL_FLAGS.get(name, type(config[name]))
         if value is None and name in OPTIONAL_FLAGS:
             continue        # None: an optional flag off (no clipping, a constant rate)
         if isinstance(value, bool) or not isinstance(value, int if kind is int else (int, float)):
@@ -215,7 +244,7 @@ def write_video(path, frames, fps):
     import imageio.v2 as imageio  # imported here: only a run that records needs ffmpeg
 
     def write(tmp_path):
-        if path.endswith('.gif'):
+        if path.lower().endswith('.gif'):
             imageio.mimwrite(tmp_path, [f[::2, ::2] for f in frames[::2]], duration=2000 / fps, loop=0)
         else:   # macro_block_size=1 keeps the 600x400 frames as they are (ffmpeg would resize them)
             imageio.mimwrite(tmp_path, frames, fps=fps, macro_block_size=1)

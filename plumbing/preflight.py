@@ -5,24 +5,29 @@ import sys
 
 from plumbing import checkpoints
 from plumbing.errors import UsageError
-from plumbing.files import (PATH_FLAGS, check_path, check_writable, load_params,
+from plumbing.files import (PATH_FLAGS, check_path, check_video_path, check_writable,
                             remove_stale_temporaries)
 from plumbing.memory import check_memory
 
 
-def check_before_any_work(config, check_config, build_networks, make_env):
+def check_before_any_work(config, load_params, build_networks, make_env, build_trainer):
     """Refuses, before any work, what check_config cannot see: a missing display, a path flag
-    that names a folder, files this run will read that are not what they should be (a checkpoint
-    to evaluate on another env than its own), flags that need more memory than is free, and
-    files it will write that cannot be. Removes the temporary files of killed writes.
-    build_networks(config, env, device) and make_env(env_id, ...): main.py's, for the memory
-    check."""
+    that names a folder or a device, files this run will read that are not what they should be (a
+    checkpoint to evaluate on another env than its own, or to resume under flags it cannot go
+    on with), flags that need more memory than is free, and files it will write that cannot be.
+    Removes the temporary files of killed writes. main.py's load_params(path, config),
+    build_networks(config, env, device), make_env(env_id, ...) and build_trainer(config, device)
+    make the checks: they build what the run would build."""
     if config['RENDER_MODE'] == 'human' and not has_display():
         raise UsageError("RENDER_MODE=human: no display here (no DISPLAY or WAYLAND_DISPLAY, or "
                          "SDL_VIDEODRIVER=dummy); use RENDER_MODE=None and watch the video at VIDEO_PATH")
     for flag in PATH_FLAGS:
         if config[flag] is not None and (flag != 'STORAGE' or config[flag].endswith('.log')):
             check_path(flag, config[flag])
+    if config['SAVE_VIDEO']:
+        check_video_path(config['VIDEO_PATH'])
+    if config['LOAD_PARAMS'] and not config['FINETUNE']:      # the flags the run will train with
+        config = config.updated(load_params(config['PARAMS_PATH'], config), config['PARAMS_PATH'])
     evaluated_class = None        # the policy class of the checkpoint that TRAIN=False evaluates
     if (not config['TRAIN'] and not config['FINETUNE']) or config['RESUME']:
         saved = checkpoints.read(config['MODEL_PATH'])
@@ -32,9 +37,13 @@ def check_before_any_work(config, check_config, build_networks, make_env):
         if not config['TRAIN']:
             check_trained_as_told(config, saved)
             evaluated_class = saved.get('policy_class', 'PolicyNetwork')
-    if config['LOAD_PARAMS'] and not config['FINETUNE']:
-        load_params(config['PARAMS_PATH'], config, check_config)
     check_memory(config, build_networks, make_env, evaluated_class)   # a study's trials train too
+    if config['TRAIN'] and config['RESUME']:     # the checkpoint put back into a trainer, and away
+        trainer = build_trainer(config, 'cpu')
+        try:
+            trainer.load_checkpoint(config['MODEL_PATH'])
+        finally:
+            trainer.envs.close()
     for flag in written_flags(config):
         check_writable(flag, config[flag])
         remove_stale_temporaries(config[flag])

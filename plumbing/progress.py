@@ -123,6 +123,13 @@ def training_line(config):
             + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
 
 
+def resuming_line(path, trainer, changed):
+    """What a resumed run says before it starts: where it goes on from, and the flags not as the
+    checkpoint was trained (checkpoints.resume_changes)."""
+    return (f"Resuming from {path}: {trainer.episode:,} episodes, {trainer.env_steps:,} steps"
+            + (f"; flags not as it was trained: {', '.join(changed)}" if changed else ""))
+
+
 def verdict(result, threshold):
     return "meets" if result['mean'] >= threshold else "does NOT meet"
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import main
-from conftest import ROOT, TINY, run_main
+from conftest import ROOT, TINY, main_in_process
 from plumbing import files
 
 # A run that trains until it is stopped (or for a minute), checkpointing every 2,000 env steps
@@ -40,7 +40,7 @@ def test_a_second_run_on_the_same_files_is_refused_and_the_first_keeps_its_own(t
     model = tmp_path / 'model' / 'model.pth'
     first = start([*LONG, 'SEED=1'], tmp_path)
     wait_for_its_first_checkpoint(first, model)
-    second = run_main([*LONG, 'SEED=2'], tmp_path)              # the default MODEL_PATH, LOG_PATH, ...
+    second = main_in_process([*LONG, 'SEED=2'], tmp_path)              # the default MODEL_PATH, LOG_PATH, ...
     assert second.returncode == 2
     assert second.stderr == (f"main.py: error: MODEL_PATH=model/model.pth: another run (process "
                              f"{first.pid}) is writing it; wait for it to end, or give this run "
@@ -48,11 +48,11 @@ def test_a_second_run_on_the_same_files_is_refused_and_the_first_keeps_its_own(t
     assert 'Training on' not in second.stdout
     # so are a RESUME of the same checkpoint and a run that would write only the same log
     for args in (['RESUME=True'], ['SAVE_MODEL=False', 'CURVE_PATH=None']):
-        refused = run_main([*LONG, *args], tmp_path)
+        refused = main_in_process([*LONG, *args], tmp_path)
         assert refused.returncode == 2 and str(first.pid) in refused.stderr, refused.stderr
     # reading is never blocked: the last whole checkpoint loads, and evaluates
     main.load_policy(str(model))
-    shown = run_main(['TRAIN=False', 'EVAL_EPISODES=3', 'SAVE_VIDEO=False'], tmp_path)
+    shown = main_in_process(['TRAIN=False', 'EVAL_EPISODES=3', 'SAVE_VIDEO=False'], tmp_path)
     assert shown.returncode == 0, shown.stderr
     first.send_signal(signal.SIGINT)                          # the first run stops, saving
     assert first.wait(timeout=120) == 130
@@ -64,7 +64,7 @@ def test_a_second_run_on_the_same_files_is_refused_and_the_first_keeps_its_own(t
     assert (tmp_path / 'model' / 'learning_curve.png').stat().st_size > 0
     # the locks are gone with their run: the next one trains
     assert not [name for name in os.listdir(tmp_path / 'model') if name.endswith('.lock')]
-    assert run_main([*TINY, 'SEED=2', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
+    assert main_in_process([*TINY, 'SEED=2', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
 
 
 def test_a_killed_run_leaves_nothing_that_refuses_the_next(tmp_path):
@@ -74,7 +74,7 @@ def test_a_killed_run_leaves_nothing_that_refuses_the_next(tmp_path):
     killed.send_signal(signal.SIGKILL)
     killed.wait(timeout=60)
     assert (tmp_path / 'model' / '.model.pth.lock').exists()   # left behind, held by nobody
-    result = run_main([*TINY, 'SAVE_VIDEO=False', 'RESUME=True', 'TRAINING_EPISODES=100'], tmp_path)
+    result = main_in_process([*TINY, 'SAVE_VIDEO=False', 'RESUME=True', 'TRAINING_EPISODES=100'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert not (tmp_path / 'model' / '.model.pth.lock').exists()
 
@@ -83,7 +83,7 @@ def test_a_study_worker_studies_beside_a_run_then_is_refused_its_training(tiny, 
     model = tmp_path / 'model.pth'
     model.write_bytes(b'a run is writing this')
     with files.held_for_writing({'MODEL_PATH': str(model)}):      # held by this process
-        result = run_main([*tiny, 'FINETUNE=True', 'FINETUNE_TRIALS=1', 'FINETUNE_SEEDS=1',
+        result = main_in_process([*tiny, 'FINETUNE=True', 'FINETUNE_TRIALS=1', 'FINETUNE_SEEDS=1',
                            'FINETUNE_STEPS=3000', f'STORAGE={tmp_path}/study.log',
                            f'PARAMS_PATH={tmp_path}/params.pkl', f'MODEL_PATH={model}',
                            'SAVE_VIDEO=False', 'LOG_PATH=None', 'CURVE_PATH=None'], tmp_path)
@@ -99,7 +99,7 @@ def test_a_study_worker_studies_beside_a_run_then_is_refused_its_training(tiny, 
 def test_a_path_flag_that_names_a_folder_is_refused_before_any_work(tiny, tmp_path, flag, folder):
     (tmp_path / folder).mkdir()
     study = ['FINETUNE=True', 'TRAIN=False'] if flag in ('PARAMS_PATH', 'STORAGE') else []
-    result = run_main([*tiny, *study, f'{flag}={folder}'], tmp_path)
+    result = main_in_process([*tiny, *study, f'{flag}={folder}'], tmp_path)
     assert result.returncode == 2
     assert result.stderr == (f"main.py: error: {flag}={folder}: is a folder; give the path of a "
                              f"file (in it, or elsewhere)\n")
@@ -108,6 +108,6 @@ def test_a_path_flag_that_names_a_folder_is_refused_before_any_work(tiny, tmp_pa
 
 
 def test_a_folder_to_evaluate_is_named_as_a_folder(tmp_path):
-    result = run_main(['TRAIN=False', f'MODEL_PATH={tmp_path}'], tmp_path)
+    result = main_in_process(['TRAIN=False', f'MODEL_PATH={tmp_path}'], tmp_path)
     assert result.returncode == 2 and 'MODEL_PATH=' in result.stderr and 'is a folder' in result.stderr
     assert 'no such file' not in result.stderr

@@ -9,7 +9,7 @@ import pytest
 import main
 from plumbing.errors import UsageError
 from plumbing.command_line import flag_comments
-from conftest import ROOT, run_main
+from conftest import ROOT, main_in_process, run_main
 
 
 def test_defaults_are_the_flags_at_the_top_of_the_file():
@@ -62,7 +62,7 @@ def test_bad_flags_are_refused(arg, words):
 
 
 def test_help_lists_every_flag_with_its_default_and_comment(tmp_path):
-    result = run_main(['--help'], tmp_path)
+    result = main_in_process(['--help'], tmp_path)
     assert result.returncode == 0
     for name, value in main.default_config().items():
         line = next(l for l in result.stdout.splitlines() if l.strip().startswith(name + '='))

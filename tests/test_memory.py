@@ -9,7 +9,7 @@ import torch
 
 import main
 from plumbing.errors import UsageError
-from conftest import ROOT, run_main
+from conftest import ROOT, main_in_process
 from plumbing import memory, preflight
 
 GIB = 2 ** 30
@@ -17,7 +17,7 @@ GIB = 2 ** 30
 
 @pytest.mark.parametrize('study', [[], ['FINETUNE=True', 'TRAIN=False']], ids=['run', 'study'])
 def test_a_network_that_cannot_fit_is_refused_in_one_line_before_any_work(tmp_path, study):
-    result = run_main(['HIDDEN_DIM=1000000000', *study], tmp_path)
+    result = main_in_process(['HIDDEN_DIM=1000000000', *study], tmp_path)
     assert result.returncode == 2
     assert result.stderr.startswith("main.py: error: HIDDEN_DIM=1000000000: the networks ")
     assert 'GiB of memory' in result.stderr and len(result.stderr.splitlines()) == 1
@@ -111,13 +111,17 @@ def test_an_envs_bytes_are_a_lower_bound_of_what_it_takes(kind, env_id, n):
     assert memory.ENV_BYTES[kind] <= measured <= 3 * memory.ENV_BYTES[kind], measured
 
 
-def test_a_checkpoint_to_evaluate_is_also_checked(tmp_path, monkeypatch, tiny):
-    model = tmp_path / 'm.pth'
-    assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
+def check_before_any_work(config):
+    preflight.check_before_any_work(config, main.load_params, main.build_networks, main.make_env,
+                                    main.build_trainer)
+
+
+def test_a_checkpoint_to_evaluate_is_also_checked(tiny_model, monkeypatch):
+    model = tiny_model
     monkeypatch.setattr(memory, 'free_memory', lambda: 1 * GIB)
     config = main.parse_flags(['TRAIN=False', f'MODEL_PATH={model}', 'EVAL_EPISODES=1000000'])
     with pytest.raises(UsageError, match='^EVAL_EPISODES=1000000: '):
-        preflight.check_before_any_work(config, main.check_flags, main.build_networks, main.make_env)
+        check_before_any_work(config)
     # a HIDDEN_DIM that the evaluated checkpoint does not use is not asked
     config = main.parse_flags(['TRAIN=False', f'MODEL_PATH={model}', 'HIDDEN_DIM=1000000000'])
-    preflight.check_before_any_work(config, main.check_flags, main.build_networks, main.make_env)
+    check_before_any_work(config)

@@ -8,7 +8,7 @@ import torch
 import main
 from plumbing.errors import UsageError
 from plumbing.envs import FRAME_STACK
-from conftest import run_main
+from conftest import main_in_process
 
 CONTINUOUS = ['ENV_ID=MountainCarContinuous-v0', 'TRAIN_TIME_LIMIT=300', 'NUM_ENVS=4',
               'EPISODES_PER_UPDATE=4', 'TRAINING_EPISODES=8', 'EVAL_EPISODES=3',
@@ -84,12 +84,12 @@ def test_continuous_actions_are_recorded_as_sampled_and_clipped_for_the_env():
 
 def test_a_continuous_run_end_to_end_and_its_checkpoint_evaluated_as_trained(tmp_path):
     model = tmp_path / 'model.pth'
-    result = run_main([*CONTINUOUS, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    result = main_in_process([*CONTINUOUS, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'MountainCarContinuous-v0 threshold of 90' in result.stdout
     assert isinstance(main.load_policy(str(model)), main.ContinuousPolicyNetwork)
     # the flags now say MountainCar-v0; the checkpoint says what it was trained on
-    result = run_main(['TRAIN=False', f'MODEL_PATH={model}', f'VIDEO_PATH={tmp_path}/v.mp4'], tmp_path)
+    result = main_in_process(['TRAIN=False', f'MODEL_PATH={model}', f'VIDEO_PATH={tmp_path}/v.mp4'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'ContinuousPolicyNetwork on MountainCarContinuous-v0' in result.stdout
     assert 'MountainCarContinuous-v0 threshold of 90' in result.stdout
@@ -178,12 +178,12 @@ def test_the_lstm_loss_reaches_every_parameter():
 
 def test_an_lstm_run_with_hidden_velocity_end_to_end(tiny, tmp_path):
     model = tmp_path / 'model.pth'
-    result = run_main([*tiny, 'POLICY=lstm', 'HIDE_VELOCITY=True', f'MODEL_PATH={model}',
+    result = main_in_process([*tiny, 'POLICY=lstm', 'HIDE_VELOCITY=True', f'MODEL_PATH={model}',
                        'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     policy = main.load_policy(str(model))
     assert isinstance(policy, main.RNNPolicyNetwork) and policy.scale.keep.tolist() == [1.0, 0.0]
-    result = run_main(['TRAIN=False', f'MODEL_PATH={model}', 'SAVE_VIDEO=False',
+    result = main_in_process(['TRAIN=False', f'MODEL_PATH={model}', 'SAVE_VIDEO=False',
                        'EVAL_EPISODES=3'], tmp_path)
     assert result.returncode == 0 and 'RNNPolicyNetwork on MountainCar-v0' in result.stdout
 
@@ -215,14 +215,14 @@ def test_the_frames_show_the_car_and_where_it_went():
 
 def test_a_cnn_run_end_to_end_and_its_checkpoint_evaluated_as_trained(tiny, tmp_path):
     model = tmp_path / 'model.pth'
-    result = run_main([*tiny, 'POLICY=cnn', 'TRAIN_TIME_LIMIT=200', 'TRAINING_EPISODES=4',
+    result = main_in_process([*tiny, 'POLICY=cnn', 'TRAIN_TIME_LIMIT=200', 'TRAINING_EPISODES=4',
                        'EVAL_EPISODES=2', 'EVAL_INTERVAL=800', f'MODEL_PATH={model}',
                        'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'Device: cpu (auto: no CUDA device here for the CNN)' in result.stdout
     policy = main.load_policy(str(model))
     assert isinstance(policy, main.CNNPolicyNetwork)
-    result = run_main(['TRAIN=False', f'MODEL_PATH={model}', f'VIDEO_PATH={tmp_path}/v.mp4',
+    result = main_in_process(['TRAIN=False', f'MODEL_PATH={model}', f'VIDEO_PATH={tmp_path}/v.mp4',
                        'EVAL_EPISODES=2'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'CNNPolicyNetwork on MountainCar-v0' in result.stdout and (tmp_path / 'v.mp4').stat().st_size > 0

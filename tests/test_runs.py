@@ -12,7 +12,7 @@ import main
 from plumbing.errors import TrainingDiverged, UsageError
 from plumbing import files
 from plumbing.training_log import TrainingLog
-from conftest import run_main
+from conftest import main_in_process, run_main
 
 
 def params_of(network):
@@ -133,7 +133,7 @@ def test_collector_keeps_the_state_after_the_last_step(tiny):
 
 def test_train_save_load_and_resume(tiny, tmp_path):
     model = tmp_path / 'model' / 'model.pth'
-    result = run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    result = main_in_process([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'Evaluation: greedy mean return' in result.stdout
     assert 'steps/s' in result.stdout and 'success' in result.stdout
@@ -154,12 +154,12 @@ def test_train_save_load_and_resume(tiny, tmp_path):
 
     # TRAIN=False evaluates the saved model and leaves it untouched
     before = model.read_bytes()
-    result = run_main([f'MODEL_PATH={model}', 'TRAIN=False', 'EVAL_EPISODES=3', 'SAVE_VIDEO=False'], tmp_path)
+    result = main_in_process([f'MODEL_PATH={model}', 'TRAIN=False', 'EVAL_EPISODES=3', 'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'Loaded model' in result.stdout and model.read_bytes() == before
 
     # RESUME=True continues from the counters and weights of the checkpoint
-    result = run_main([*tiny, f'MODEL_PATH={model}', 'RESUME=True', 'TRAINING_EPISODES=32',
+    result = main_in_process([*tiny, f'MODEL_PATH={model}', 'RESUME=True', 'TRAINING_EPISODES=32',
                        'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     resumed = torch.load(model, weights_only=True)
@@ -200,14 +200,14 @@ def test_resume_trains_with_the_learning_rates_of_the_flags(tiny, tmp_path):
 
 
 def test_missing_or_foreign_model_is_refused(tmp_path):
-    result = run_main(['TRAIN=False', f'MODEL_PATH={tmp_path}/none.pth'], tmp_path)
+    result = main_in_process(['TRAIN=False', f'MODEL_PATH={tmp_path}/none.pth'], tmp_path)
     assert result.returncode == 2 and 'MODEL_PATH' in result.stderr and 'no such file' in result.stderr
     junk = tmp_path / 'junk.pth'
     junk.write_bytes(b'not a model')
-    result = run_main(['TRAIN=False', f'MODEL_PATH={junk}'], tmp_path)
+    result = main_in_process(['TRAIN=False', f'MODEL_PATH={junk}'], tmp_path)
     assert result.returncode == 2 and 'not a checkpoint' in result.stderr
     assert junk.read_bytes() == b'not a model'
-    result = run_main(['RESUME=True', f'MODEL_PATH={junk}'], tmp_path)
+    result = main_in_process(['RESUME=True', f'MODEL_PATH={junk}'], tmp_path)
     assert result.returncode == 2 and junk.read_bytes() == b'not a model'
 
 
@@ -231,18 +231,19 @@ def test_params_file_round_trip_and_refusals(tmp_path):
         main.load_params(str(evil), defaults)
     assert not (tmp_path / 'pwned.txt').exists() and not os.path.exists('pwned.txt')
 
-    for bad, words in [({'lr': 0.001, 'gamma': 0.99}, "'lr' is not a numeric flag"),
-                       ({'MODEL_PATH': 'x.pth'}, "'MODEL_PATH' is not a numeric flag"),
+    for bad, words in [({'MAX_ENV_STEPS': 10 ** 12}, "'MAX_ENV_STEPS' is not one of the study's flags"),
+                       ({'lr': 0.001, 'gamma': 0.99}, "'lr' is not one of the study's flags"),
+                       ({'MODEL_PATH': 'x.pth'}, "'MODEL_PATH' is not one of the study's flags"),
                        ({'NUM_ENVS': 8.5}, "NUM_ENVS=8.5: must be an integer"),
                        ({'NUM_ENVS': None}, "NUM_ENVS=None: must be an integer"),
-                       ({'BASELINE': 1}, "'BASELINE' is not a numeric flag"),
+                       ({'BASELINE': 1}, "'BASELINE' is not one of the study's flags"),
                        ({'LEARNING_RATE': -1.0}, "LEARNING_RATE=-1.0: must be > 0"),
                        ([0.001, 0.99], "expected a dict")]:
         wrong = tmp_path / 'wrong.pkl'
         wrong.write_bytes(pickle.dumps(bad))
         with pytest.raises(UsageError, match=f"PARAMS_PATH=.*{words}"):
             main.load_params(str(wrong), defaults)
-    result = run_main(['LOAD_PARAMS=True', f'PARAMS_PATH={wrong}'], tmp_path)
+    result = main_in_process(['LOAD_PARAMS=True', f'PARAMS_PATH={wrong}'], tmp_path)
     assert result.returncode == 2 and 'PARAMS_PATH' in result.stderr
     assert not (tmp_path / 'model').exists()
 
@@ -307,12 +308,11 @@ def test_ctrl_c_or_sigterm_saves_the_steps_trained_until_then(tiny, tmp_path, si
     assert int(rows[-1]['env_steps']) == checkpoint['env_steps']
 
 
-def test_sigterm_in_the_final_evaluation_exits_143(tiny, tmp_path):
+def test_sigterm_in_the_final_evaluation_exits_143(tiny_model, tmp_path):
     import subprocess
     import sys
     from conftest import ROOT
-    model = tmp_path / 'model.pth'
-    assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
+    model = tiny_model
     # 20,000 greedy episodes of a barely trained car: seconds of evaluation
     process = subprocess.Popen([sys.executable, os.path.join(ROOT, 'main.py'), 'TRAIN=False',
                                 f'MODEL_PATH={model}', 'EVAL_EPISODES=20000', 'SAVE_VIDEO=False'],
@@ -403,12 +403,12 @@ def test_an_action_repeat_is_the_same_action_stepped_again(seed):   # steps, or 
 
 def test_a_checkpoint_acts_with_the_action_repeat_it_was_trained_with(tiny, tmp_path):
     model = tmp_path / 'm.pth'
-    result = run_main([*tiny, 'ACTION_REPEAT=3', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    result = main_in_process([*tiny, 'ACTION_REPEAT=3', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     policy = main.load_policy(str(model))
     assert policy.action_repeat == 3
     # TRAIN=False, whatever ACTION_REPEAT says now, evaluates it as it was trained
-    shown = run_main(['TRAIN=False', f'MODEL_PATH={model}', 'SAVE_VIDEO=False', 'EVAL_EPISODES=3',
+    shown = main_in_process(['TRAIN=False', f'MODEL_PATH={model}', 'SAVE_VIDEO=False', 'EVAL_EPISODES=3',
                       'ACTION_REPEAT=1'], tmp_path)
     assert shown.returncode == 0, shown.stderr
     want = main.evaluate_policy(policy, 'MountainCar-v0', 3, main.TEST_SEED)
@@ -454,7 +454,7 @@ def test_an_evaluation_gives_up_only_when_it_cannot_pass(pass_mark):
 
 
 def test_a_run_ends_with_a_summary(tiny, tmp_path):
-    result = run_main([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
+    result = main_in_process([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     summary = result.stdout.split('Summary:\n')[1].splitlines()
     assert summary[0].startswith('  trained PolicyNetwork on MountainCar-v0; flags changed: ')
@@ -470,10 +470,9 @@ def test_a_run_ends_with_a_summary(tiny, tmp_path):
 
 
 @pytest.mark.parametrize('flag, value', [('ENV_ID', 'MountainCarContinuous-v0'), ('POLICY', 'lstm')])
-def test_a_checkpoint_is_not_evaluated_as_what_it_is_not(tiny, tmp_path, flag, value):
-    model = tmp_path / 'm.pth'
-    assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
-    result = run_main(['TRAIN=False', f'MODEL_PATH={model}', f'{flag}={value}'], tmp_path)
+def test_a_checkpoint_is_not_evaluated_as_what_it_is_not(tiny_model, tmp_path, flag, value):
+    model = tiny_model
+    result = main_in_process(['TRAIN=False', f'MODEL_PATH={model}', f'{flag}={value}'], tmp_path)
     assert result.returncode == 2 and len(result.stderr.splitlines()) == 1
     default = {'ENV_ID': 'MountainCar-v0', 'POLICY': 'mlp'}[flag]
     assert result.stderr.startswith(f"main.py: error: {flag}={value}: MODEL_PATH={model} was "
@@ -481,10 +480,9 @@ def test_a_checkpoint_is_not_evaluated_as_what_it_is_not(tiny, tmp_path, flag, v
     assert 'Loaded model' not in result.stdout
 
 
-def test_evaluating_a_checkpoint_lists_only_the_flags_that_act(tiny, tmp_path):
-    model = tmp_path / 'm.pth'
-    assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
-    result = run_main(['TRAIN=False', f'MODEL_PATH={model}', 'EVAL_EPISODES=5', 'SAVE_VIDEO=False',
+def test_evaluating_a_checkpoint_lists_only_the_flags_that_act(tiny_model, tmp_path):
+    model = tiny_model
+    result = main_in_process(['TRAIN=False', f'MODEL_PATH={model}', 'EVAL_EPISODES=5', 'SAVE_VIDEO=False',
                        'LEARNING_RATE=0.5', 'NUM_ENVS=2'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'not read when TRAIN=False evaluates a checkpoint: LEARNING_RATE=0.5, NUM_ENVS=2' in result.stdout
@@ -493,10 +491,9 @@ def test_evaluating_a_checkpoint_lists_only_the_flags_that_act(tiny, tmp_path):
                        f"SAVE_VIDEO=False, EVAL_EPISODES=5, MODEL_PATH={model} (the command line)")
 
 
-def test_a_diverging_run_stops_with_one_line_and_keeps_a_finite_checkpoint(tiny, tmp_path):
-    model = tmp_path / 'm.pth'
-    assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
-    result = run_main([*tiny, 'RESUME=True', 'TRAINING_EPISODES=60', 'LEARNING_RATE=1e30',
+def test_a_diverging_run_stops_with_one_line_and_keeps_a_finite_checkpoint(tiny, tiny_model, tmp_path):
+    model = tiny_model
+    result = main_in_process([*tiny, 'RESUME=True', 'TRAINING_EPISODES=60', 'LEARNING_RATE=1e30',
                        f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 3
     assert result.stderr.startswith('main.py: error: training diverged at env step ')
@@ -522,7 +519,7 @@ def test_weights_that_became_inf_never_replace_the_last_checkpoint(tiny, tmp_pat
 @pytest.mark.parametrize('flag', ['MODEL_PATH', 'VIDEO_PATH'])
 def test_an_unwritable_output_folder_is_refused_before_any_work(tiny, tmp_path, flag):
     (tmp_path / 'a_file').write_text('not a folder')
-    result = run_main([*tiny, f'{flag}={tmp_path}/a_file/out.bin'], tmp_path)
+    result = main_in_process([*tiny, f'{flag}={tmp_path}/a_file/out.mp4'], tmp_path)
     assert result.returncode == 2 and result.stderr.startswith(f'main.py: error: {flag}=')
     assert 'cannot write in' in result.stderr and 'Training on' not in result.stdout
     assert sorted(os.listdir(tmp_path)) == ['a_file']
@@ -597,11 +594,11 @@ def test_stale_temporary_files_of_a_killed_run_are_removed(tiny, tmp_path):
     dead = subprocess.Popen([sys.executable, '-c', 'pass'])
     dead.wait()                                          # a process id that has ended
     stale = tmp_path / f'.m.tmp{dead.pid}.pth'
-    live = tmp_path / f'.m.tmp{os.getpid()}.pth'         # a writer still running: left alone
+    live = tmp_path / f'.m.tmp{os.getppid()}.pth'        # a writer still running: left alone
     other = tmp_path / f'.other.tmp{dead.pid}.pth'       # not a temporary of MODEL_PATH
     for f in (stale, live, other):
         f.write_bytes(b'half a checkpoint')
-    result = run_main([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
+    result = main_in_process([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert not stale.exists() and live.exists() and other.exists()
     main.load_policy(str(tmp_path / 'm.pth'))
@@ -610,7 +607,7 @@ def test_stale_temporary_files_of_a_killed_run_are_removed(tiny, tmp_path):
 def test_the_training_log_has_a_row_per_update_and_a_resume_appends(tiny, tmp_path):
     import csv
     model, log = tmp_path / 'm.pth', tmp_path / 'model' / 'training_log.csv'
-    result = run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
+    result = main_in_process([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     with open(log) as f:
         rows = list(csv.DictReader(f))
@@ -626,7 +623,7 @@ def test_the_training_log_has_a_row_per_update_and_a_resume_appends(tiny, tmp_pa
     # a row cut short by a kill is dropped, and a resumed run appends after the checkpoint's rows
     with open(log, 'a') as f:
         f.write('123456789,4,1,0.5,-3')
-    result = run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False', 'RESUME=True',
+    result = main_in_process([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False', 'RESUME=True',
                        'TRAINING_EPISODES=32'], tmp_path)
     assert result.returncode == 0, result.stderr
     with open(log) as f:
@@ -638,7 +635,7 @@ def test_the_training_log_has_a_row_per_update_and_a_resume_appends(tiny, tmp_pa
 
 
 def test_the_learning_curve_is_a_real_image(tiny, tmp_path):
-    result = run_main([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False',
+    result = main_in_process([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False',
                        f'CURVE_PATH={tmp_path}/curve.png'], tmp_path)
     assert result.returncode == 0, result.stderr
     image = imageio.imread(tmp_path / 'curve.png')
@@ -663,7 +660,7 @@ def test_the_curve_is_drawn_once_curve_seconds_have_passed_and_at_the_end(tmp_pa
 
 
 def test_the_progress_output_is_plain_lines_when_not_a_terminal(tiny, tmp_path):
-    result = run_main([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
+    result = main_in_process([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     lines = [line for line in result.stdout.splitlines() if line.startswith('steps ')]
     assert lines and '\r' not in result.stdout and '\r' not in result.stderr
@@ -671,7 +668,7 @@ def test_the_progress_output_is_plain_lines_when_not_a_terminal(tiny, tmp_path):
 
 
 def test_a_gif_video(tiny, tmp_path):
-    result = run_main([*tiny, f'MODEL_PATH={tmp_path}/m.pth', f'VIDEO_PATH={tmp_path}/car.gif'], tmp_path)
+    result = main_in_process([*tiny, f'MODEL_PATH={tmp_path}/m.pth', f'VIDEO_PATH={tmp_path}/car.gif'], tmp_path)
     assert result.returncode == 0, result.stderr
     frames = imageio.mimread(tmp_path / 'car.gif')
     assert len(frames) > 50 and frames[0].shape[:2] == (200, 300)
@@ -686,11 +683,10 @@ def test_a_nearly_full_disk_is_refused(tmp_path, monkeypatch):
     assert os.listdir(tmp_path) == []
 
 
-def test_resume_with_another_policy_is_refused(tiny, tmp_path):
-    model = tmp_path / 'm.pth'
-    assert run_main([*tiny, f'MODEL_PATH={model}', 'SAVE_VIDEO=False'], tmp_path).returncode == 0
+def test_resume_with_another_policy_is_refused(tiny, tiny_model, tmp_path):
+    model = tiny_model
     before = model.read_bytes()
-    result = run_main([*tiny, 'POLICY=lstm', 'RESUME=True', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'],
+    result = main_in_process([*tiny, 'POLICY=lstm', 'RESUME=True', f'MODEL_PATH={model}', 'SAVE_VIDEO=False'],
                       tmp_path)
     assert result.returncode == 2 and 'holds a PolicyNetwork' in result.stderr
     assert model.read_bytes() == before

@@ -16,7 +16,7 @@ import main
 from plumbing import study as studies
 from plumbing.study import counted_trials, in_search_space, make_storage
 from plumbing.study import open_study as open_study_in
-from conftest import ROOT, run_main
+from conftest import ROOT, main_in_process
 
 # A trial here trains 1 seed for 3,000 steps: seconds, not minutes.
 STUDY = ['FINETUNE=True', 'TRAIN=False', 'FINETUNE_SEEDS=1', 'FINETUNE_STEPS=3000']
@@ -51,7 +51,7 @@ def test_the_search_space_holds_the_defaults_and_a_new_study_starts_with_them(tm
 
 
 def test_a_tiny_study_end_to_end_then_continued_then_loaded(tiny, tmp_path):
-    result = run_main(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=3'), tmp_path)
+    result = main_in_process(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=3'), tmp_path)
     assert result.returncode == 0, result.stderr
     assert result.stdout.count('trials done') == 3
     assert len(counted_trials(load_study(tmp_path / 'study.log'))) == 3
@@ -67,17 +67,17 @@ def test_a_tiny_study_end_to_end_then_continued_then_loaded(tiny, tmp_path):
     # A rerun continues the study: with the same budget nothing is left to do, with a larger
     # one it runs only the missing trials.
     journal = (tmp_path / 'study.log').read_bytes()
-    result = run_main(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=3'), tmp_path)
+    result = main_in_process(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=3'), tmp_path)
     assert result.returncode == 0 and '3 there already' in result.stdout
     assert 'trials done' not in result.stdout
     assert (tmp_path / 'study.log').read_bytes() == journal     # a full study is only read
-    result = run_main(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=4'), tmp_path)
+    result = main_in_process(study_args(tiny, tmp_path, 'FINETUNE_TRIALS=4'), tmp_path)
     assert result.returncode == 0 and result.stdout.count('trials done') == 1
     assert len(counted_trials(load_study(tmp_path / 'study.log'))) == 4
 
     # LOAD_PARAMS=True trains with every tuned flag, and says which
     params = main.load_params(str(tmp_path / 'params.pkl'), main.parse_flags([]))
-    result = run_main([*tiny, 'LOAD_PARAMS=True', f'PARAMS_PATH={tmp_path}/params.pkl',
+    result = main_in_process([*tiny, 'LOAD_PARAMS=True', f'PARAMS_PATH={tmp_path}/params.pkl',
                        'MAX_ENV_STEPS=2000', f'MODEL_PATH={tmp_path}/model.pth', 'SAVE_VIDEO=False'],
                       tmp_path)
     assert result.returncode == 0, result.stderr
@@ -130,8 +130,8 @@ def test_a_worker_killed_mid_trial_loses_nothing_and_its_trial_runs_again(tiny, 
     worker.wait()
     assert running, "no trial was running"
     lost = running[0]
-
-    result = run_main([*args, 'HEARTBEAT_SECONDS=1'], tmp_path)
+    time.sleep(1.5)                               # silent for longer than HEARTBEAT_SECONDS
+    result = main_in_process([*args, 'HEARTBEAT_SECONDS=1'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert f"Trial {lost.number} was lost" in result.stdout
     study = load_study(tmp_path / 'study.log')
@@ -155,7 +155,7 @@ def test_a_worker_given_sigterm_leaves_its_trial_as_ctrl_c_does(tiny, tmp_path):
     study = load_study(tmp_path / 'study.log')
     assert study.trials[running[0].number].state.name == 'FAIL'
     assert len(counted_trials(study)) == 0
-    result = run_main(args, tmp_path)          # the next worker runs the study to its budget
+    result = main_in_process(args, tmp_path)          # the next worker runs the study to its budget
     assert result.returncode == 0, result.stderr
     assert states(load_study(tmp_path / 'study.log')) == ['COMPLETE', 'COMPLETE']
 
@@ -164,12 +164,12 @@ def test_a_lost_last_trial_queued_again_runs_before_the_study_ends(tiny, tmp_pat
     # Trial 0 finished, trial 1 lost (RUNNING, its worker gone) in a study of 2: the rerun that
     # is queued for it counts toward the budget, which must not end the study before it runs.
     args = study_args(tiny, tmp_path, 'FINETUNE_TRIALS=1')
-    assert run_main(args, tmp_path).returncode == 0
+    assert main_in_process(args, tmp_path).returncode == 0
     study = load_study(tmp_path / 'study.log')
     lost = study.ask()
     main.Optimizer(main.parse_flags([]), 'cpu').suggest_flags(lost)
     time.sleep(1.5)                               # silent for longer than HEARTBEAT_SECONDS
-    result = run_main([*args, 'FINETUNE_TRIALS=2', 'HEARTBEAT_SECONDS=1'], tmp_path)
+    result = main_in_process([*args, 'FINETUNE_TRIALS=2', 'HEARTBEAT_SECONDS=1'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert f"Trial {lost.number} was lost" in result.stdout
     study = load_study(tmp_path / 'study.log')
@@ -208,7 +208,7 @@ def test_a_diverging_trial_fails_and_the_study_goes_on(tiny, tmp_path, monkeypat
 ])
 def test_a_storage_that_is_not_one_is_refused(tmp_path, storage, words):
     (tmp_path / 'garbage.log').write_text('not a journal\n')
-    result = run_main(['FINETUNE=True', f'STORAGE={storage}'], tmp_path)
+    result = main_in_process(['FINETUNE=True', f'STORAGE={storage}'], tmp_path)
     assert result.returncode == 2 and words in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and 'secret' not in result.stderr
     assert (tmp_path / 'garbage.log').read_text() == 'not a journal\n'
@@ -232,7 +232,7 @@ def test_two_workers_on_postgresql_run_exactly_the_budget(tiny, tmp_path):
 def test_finetune_then_train_uses_the_best_flags(tiny, tmp_path):
     args = study_args(tiny, tmp_path, 'FINETUNE_TRIALS=2', 'TRAIN=True', 'MAX_ENV_STEPS=2000',
                       'SAVE_VIDEO=False')
-    result = run_main(args, tmp_path)
+    result = main_in_process(args, tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'Training with the tuned flags from the study just run' in result.stdout
     best = studies.best_trial(load_study(tmp_path / 'study.log')).params
@@ -301,7 +301,7 @@ def test_a_study_of_the_older_objective_is_refused_untouched(tmp_path):
     storage = tmp_path / 'study.log'
     optuna.create_study(study_name='reinforce', storage=make_storage(str(storage)), direction='maximize')
     journal = storage.read_bytes()
-    result = run_main(['FINETUNE=True', 'TRAIN=False', f'STORAGE={storage}'], tmp_path)
+    result = main_in_process(['FINETUNE=True', 'TRAIN=False', f'STORAGE={storage}'], tmp_path)
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
         f"main.py: error: STUDY_NAME=reinforce: the study of that name in STORAGE={storage} "
