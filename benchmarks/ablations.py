@@ -1,6 +1,6 @@
 """What each addition to the article's algorithm does: the default run with one change undone.
 
-    python benchmarks/ablations.py [SEEDS=0] [ROWS=0,1,...] [NAME=value ...]
+    python benchmarks/ablations.py [SEEDS=0] [ROWS=0,1,...] [--heldout 1000] [--raw-steps 200000] [NAME=value ...]
 
 Every row is main.py's default configuration with the flags shown, on the same budget
 (MAX_ENV_STEPS=6M, MAX_TRAIN_SECONDS=300, unless overridden). NAME=value arguments apply to
@@ -14,7 +14,7 @@ import statistics
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from time_to_solve import int_list_arg, main, raw_steps_per_second, solve_one  # noqa: E402
+from time_to_solve import int_list_arg, main, measure_options, raw_steps_per_second, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
 # The flags the variants share (main.FOUR_ENVS_HOLDING_4), each action held for 4 steps
@@ -86,17 +86,18 @@ def row_line(name, flags, r):
 
 def main_benchmark(argv):
     # ROWS=0,3,...: some of the variants, by their place in VARIANTS
+    options, argv = measure_options(argv)
     chosen, argv = int_list_arg(argv, 'ROWS', range(len(VARIANTS)))
     seeds, extra = int_list_arg(argv, 'SEEDS', [0])
     rows, raw_rates = [], []
     for name, flags in (VARIANTS[i] for i in chosen):
         for seed in seeds:
-            raw_rates.append(raw_steps_per_second())
+            raw_rates.append(raw_steps_per_second(options.raw_steps))
             # a row's own flags win over the command line's (e.g. its own STOP_RETURN)
-            rows.append((name, flags, solve_one(seed, [*BUDGET, *extra, *flags])))
+            rows.append((name, flags, solve_one(seed, [*BUDGET, *extra, *flags], options.heldout)))
             print(f"row done (raw env {raw_rates[-1]:,.0f} steps/s before it): "
                   + row_line(*rows[-1]), flush=True)
-    raw_rates.append(raw_steps_per_second())
+    raw_rates.append(raw_steps_per_second(options.raw_steps))
     print("\n| change | flags | seed | steps to first eval >= -110 | steps at stop | seconds | held-out mean (1000 starts) | success |")
     print("|---|---|---|---|---|---|---|---|")
     for row in rows:

@@ -1,6 +1,6 @@
 """What oneDNN does to the LSTM policy's speed on the CPU, with and without it, side by side.
 
-    python benchmarks/lstm_onednn.py [--rounds 7] [--steps 8000]
+    python benchmarks/lstm_onednn.py [--rounds 7] [--steps 8000] [--length 5000]
 
 PyTorch's CPU LSTM hands each call to oneDNN (torch.backends.mkldnn) when it is enabled, as it
 is by default. RNNPolicyNetwork.step turns it off for its one-step calls; the update keeps it.
@@ -65,11 +65,12 @@ def main_benchmark():
     parser = argparse.ArgumentParser()
     parser.add_argument('--rounds', type=int, default=7)
     parser.add_argument('--steps', type=int, default=8000)
+    parser.add_argument('--length', type=int, default=5000, help="steps of each of the update's 4 episodes")
     args = parser.parse_args()
     torch.set_num_threads(1)
     config = main.parse_flags(FLAGS)
     trainers = {on: main.build_trainer(config, torch.device('cpu')) for on in (False, True)}
-    episodes = batch_of_episodes()
+    episodes = batch_of_episodes(length=args.length)
     collection = {False: [], True: []}
     update = {False: [], True: []}
     for _ in range(args.rounds):
@@ -81,7 +82,7 @@ def main_benchmark():
     print(f"us per env step, medians of {args.rounds} alternating rounds ({' '.join(FLAGS)}):")
     print(f"  collection, 4 envs ({args.steps:,} steps a round): oneDNN off (main.py) "
           f"{c[False]:6.1f}, on {c[True]:6.1f}: x{c[True] / c[False]:.2f}")
-    print(f"  update, 4 episodes of 5,000 steps: oneDNN on (main.py) {u[True]:6.1f}, "
+    print(f"  update, 4 episodes of {args.length:,} steps: oneDNN on (main.py) {u[True]:6.1f}, "
           f"off {u[False]:6.1f}: x{u[False] / u[True]:.2f}")
 
 

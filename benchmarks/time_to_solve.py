@@ -1,6 +1,6 @@
 """Time to solve: the default run for SEED=0..4, and its model on 1,000 held-out starts.
 
-    python benchmarks/time_to_solve.py [SEEDS=0,1,2,3,4] [NAME=value ...]
+    python benchmarks/time_to_solve.py [SEEDS=0,1,2,3,4] [--heldout 1000] [--raw-steps 200000] [NAME=value ...]
 
 For each seed it runs main.py's default configuration (no video; its model, log and curve
 under /tmp) and reports the env steps and wall time until a periodic evaluation first met the
@@ -12,6 +12,7 @@ Before each seed and after the last, it times the raw env (random actions, no le
 every time can be read as a cost in raw env steps (seconds x raw steps/s) and compared across
 machines.
 """
+import argparse
 import os
 import statistics
 import sys
@@ -23,9 +24,10 @@ from throughput import worker_raw  # noqa: E402
 
 HELDOUT_SEED = 3_000_000   # neither training (SEED * 1000 + i) nor VALIDATION_SEED / TEST_SEED
 HELDOUT_EPISODES = 1000
+RAW_STEPS = 200_000        # each timing of the raw env
 
 
-def solve_one(seed, extra):
+def solve_one(seed, extra, heldout_episodes=HELDOUT_EPISODES):
     folder = tempfile.mkdtemp(prefix=f'time_to_solve_{seed}_')
     # every file of the run in its own folder: a user's model, log and curve stay as they are
     config = main.parse_flags([f'SEED={seed}', 'SAVE_VIDEO=False', f'MODEL_PATH={folder}/model.pth',
@@ -35,7 +37,7 @@ def solve_one(seed, extra):
     threshold = main.reward_threshold(config['ENV_ID'])
     first = next((r for r in summary['history'] if r['mean'] >= threshold), None)
     policy = main.load_policy(config['MODEL_PATH'])
-    heldout = main.evaluate_policy(policy, config['ENV_ID'], HELDOUT_EPISODES, HELDOUT_SEED)
+    heldout = main.evaluate_policy(policy, config['ENV_ID'], heldout_episodes, HELDOUT_SEED)
     return {'seed': seed,
             'first_steps': first and first['env_steps'], 'first_seconds': first and first['seconds'],
             'steps': summary['env_steps'], 'seconds': summary['train_seconds'],
@@ -60,21 +62,32 @@ def int_list_arg(argv, name, default):
     return values, rest
 
 
-def raw_steps_per_second(steps=200_000):
+def measure_options(argv):
+    """--heldout N (the held-out starts, 1,000) and --raw-steps N (each timing of the raw env,
+    200,000), and the rest of argv."""
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument('--heldout', type=int, default=HELDOUT_EPISODES)
+    parser.add_argument('--raw-steps', type=int, default=RAW_STEPS)
+    return parser.parse_known_args(argv)
+
+
+def raw_steps_per_second(steps=RAW_STEPS):
     run = worker_raw(steps)
     return run['steps'] / run['seconds']
 
 
 def main_benchmark(argv):
+    options, argv = measure_options(argv)
     seeds, extra = int_list_arg(argv, 'SEEDS', [0, 1, 2, 3, 4])
     rows, raw_rates = [], []
     for seed in seeds:
-        raw_rates.append(raw_steps_per_second())
-        rows.append(solve_one(seed, extra))
-    raw_rates.append(raw_steps_per_second())
+        raw_rates.append(raw_steps_per_second(options.raw_steps))
+        rows.append(solve_one(seed, extra, options.heldout))
+    raw_rates.append(raw_steps_per_second(options.raw_steps))
     raw = statistics.median(raw_rates)
     mark = f"{main.reward_threshold(main.parse_flags(extra)['ENV_ID']):g}"   # -110, or 90 (continuous)
-    print(f"\nseed | steps to first eval >= {mark} | seconds | steps at stop | seconds | held-out mean (1000) | success")
+    print(f"\nseed | steps to first eval >= {mark} | seconds | steps at stop | seconds | "
+          f"held-out mean ({options.heldout}) | success")
     for r in rows:
         first_steps = f"{r['first_steps']:,}" if r['first_steps'] else 'never'
         first_seconds = f"{r['first_seconds']:.1f}" if r['first_seconds'] else '-'
@@ -87,7 +100,8 @@ def main_benchmark(argv):
     solved = sum(r['heldout_mean'] >= float(mark) for r in rows)
     print(f"seeds whose held-out mean >= {mark}: {solved} of {len(rows)}")
     print(f"raw env, random actions: median {raw:,.0f} steps/s "
-          f"(range {min(raw_rates):,.0f} .. {max(raw_rates):,.0f}, {len(raw_rates)} runs of 200,000 steps)")
+          f"(range {min(raw_rates):,.0f} .. {max(raw_rates):,.0f}, {len(raw_rates)} runs of "
+          f"{options.raw_steps:,} steps)")
     cost = statistics.median(r['seconds'] for r in rows) * raw
     print(f"median seconds of training x raw steps/s = {cost / 1e6:.1f}M raw env steps")
 

@@ -1,6 +1,6 @@
 """Where a training step's time goes: microseconds per env step, by part.
 
-    python benchmarks/where_time_goes.py [--rounds 15] [--steps 16000] [NAME=value ...]
+    python benchmarks/where_time_goes.py [--rounds 15] [--steps 16000] [--batch 32] [--late-repeats 200] [NAME=value ...]
 
 The collector is timed three ways, in alternating rounds in one process (so that the machine's
 drift hits all of them alike), and the differences give each part's cost:
@@ -80,14 +80,14 @@ def median_update_seconds(trainer, episodes, threads, repeats, warmup):
     return statistics.median(seconds)
 
 
-def update_cost(threads, repeats=3):
-    """us per row on a big batch: 32 episodes of 5,000 rows, all cut by the time limit."""
+def update_cost(threads, n_episodes=32, repeats=3):
+    """us per row on a big batch: n_episodes episodes of 5,000 rows, all cut by the time limit."""
     trainer = main.build_trainer(main.parse_flags([]), torch.device('cpu'))
-    episodes = random_episodes(32, 5000, False, -1.0, 5000)
-    return median_update_seconds(trainer, episodes, threads, repeats, warmup=1) / (32 * 5000) * 1e6
+    episodes = random_episodes(n_episodes, 5000, False, -1.0, 5000)
+    return median_update_seconds(trainer, episodes, threads, repeats, warmup=1) / (n_episodes * 5000) * 1e6
 
 
-def late_update_ms(threads, flags, repeats=200):
+def late_update_ms(threads, flags, repeats):
     """ms per update on a late batch of the flags: EPISODES_PER_UPDATE episodes of ~105 env
     steps (ACTION_REPEAT of them a row), where an update's fixed costs are most of it."""
     config = main.parse_flags(['SAVE_MODEL=False', *flags])
@@ -103,6 +103,8 @@ def main_benchmark():
     parser = argparse.ArgumentParser()
     parser.add_argument('--rounds', type=int, default=15)
     parser.add_argument('--steps', type=int, default=16_000)
+    parser.add_argument('--batch', type=int, default=32, help='episodes of 5,000 rows in the big batch')
+    parser.add_argument('--late-repeats', type=int, default=200, help='updates timed on the late batch')
     parser.add_argument('flags', nargs='*', help='NAME=value flags for main.py')
     args = parser.parse_args()
     c = collector_costs(args.rounds, args.steps, args.flags)
@@ -113,9 +115,9 @@ def main_benchmark():
           f"recording {c['no forward pass'] - c['no forward, no record']:5.2f}, "
           f"env.step and the loop {c['no forward, no record']:5.2f}")
     for threads in (1, 2):
-        print(f"update, us per batch step, THREADS={threads}: {update_cost(threads):5.2f}")
+        print(f"update, us per batch step, THREADS={threads}: {update_cost(threads, args.batch):5.2f}")
     for threads in (1, 2):
-        ms, n, rows = late_update_ms(threads, args.flags)
+        ms, n, rows = late_update_ms(threads, args.flags, args.late_repeats)
         print(f"update of a late batch ({n} episodes of {rows} rows), ms, THREADS={threads}: {ms:5.2f}")
 
 

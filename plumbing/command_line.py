@@ -219,6 +219,9 @@ def check_config(config, search_space):
             f"CURVE_PATH={config['CURVE_PATH']}: the curve is drawn from the training log; "
             "give a LOG_PATH, or CURVE_PATH=None")
     require(config['INIT_STD'] > 0, f"INIT_STD={config['INIT_STD']}: must be > 0")
+    require(not (config['FINETUNE'] and config['TRAIN'] and config['RESUME']),
+            "RESUME=True: a study's best flags would go on from a checkpoint trained with others; "
+            "study first (FINETUNE=True TRAIN=False), then train with LOAD_PARAMS=True")
     require(config['POLICY'] in POLICIES, f"POLICY={config['POLICY']}: use one of {', '.join(POLICIES)}")
     require(config['POLICY'] != 'cnn' or not config['HIDE_VELOCITY'],
             "HIDE_VELOCITY=True: for a policy that sees states; POLICY=cnn sees frames, use POLICY=lstm")

@@ -43,11 +43,17 @@ def exit_status(work):
     try:
         work()
     except (UsageError, TrainingDiverged) as e:
-        print(f"main.py: error: {e}", file=sys.stderr)
+        print(f"main.py: error: {one_line(str(e))}", file=sys.stderr)
         return 2 if isinstance(e, UsageError) else 3
     except KeyboardInterrupt as e:
         return e.exit_status if isinstance(e, Interrupted) else 130
     return 0
+
+
+def one_line(message):
+    """message with every character that would break its line or not show (a value given as
+    NAME=text may hold any) written as its escape, e.g. \\x85."""
+    return ''.join(c if c.isprintable() else repr(c)[1:-1] for c in message)
 
 
 def signal_name(signum):

@@ -1,4 +1,5 @@
 import contextlib
+import importlib.util
 import io
 import os
 import shutil
@@ -46,10 +47,12 @@ class Ran:
     stderr: str
 
 
-def main_in_process(args, cwd):
+def main_in_process(args, cwd, main=None):
     """main.main(args) in this process, in the folder cwd: what `python main.py args...` prints
-    and its exit status, without the seconds of a new Python importing torch and gymnasium."""
-    import main
+    and its exit status, without the seconds of a new Python importing torch and gymnasium.
+    main: another copy of main.py, imported (load_main); the repository's by default."""
+    if main is None:
+        import main
     out, err = io.StringIO(), io.StringIO()
     previous = os.getcwd()
     os.chdir(cwd)
@@ -59,6 +62,14 @@ def main_in_process(args, cwd):
     finally:
         os.chdir(previous)
     return Ran(status, out.getvalue(), err.getvalue())
+
+
+def load_main(path, name):
+    """The copy of main.py at path, imported as the module name (beside the repository's)."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 @pytest.fixture

@@ -92,16 +92,21 @@ def base_checkpoint(tmp_path_factory):
     folder = tmp_path_factory.mktemp('base')
     ran = main_in_process(BASE, folder)
     assert ran.returncode == 0, ran.stderr
-    return (folder / 'model' / 'm.pth').read_bytes()
+    return folder / 'model' / 'm.pth'
 
 
-def example_folder(checkpoint_bytes):
-    """A fresh folder holding what an example's run may read: the BASE checkpoint, the shipped
-    params file, a regular file, a folder and a FIFO."""
+def read_bytes(path):
+    with open(path, 'rb') as f:
+        return f.read()
+
+
+def example_folder(checkpoint):
+    """A fresh folder holding what an example's run may read: the checkpoint (its path, or its
+    bytes), the shipped params file, a regular file, a folder and a FIFO."""
     folder = tempfile.mkdtemp(prefix='bad-input-')
     os.makedirs(os.path.join(folder, 'model'))
     with open(os.path.join(folder, 'model', 'm.pth'), 'wb') as f:
-        f.write(checkpoint_bytes)
+        f.write(checkpoint if isinstance(checkpoint, bytes) else read_bytes(checkpoint))
     shutil.copy(os.path.join(ROOT, 'params.pkl'), os.path.join(folder, 'params.pkl'))
     os.makedirs(os.path.join(folder, 'a_folder'))
     with open(os.path.join(folder, 'a_file'), 'w') as f:
@@ -249,7 +254,7 @@ def broken_checkpoints(draw, checkpoint_bytes):
 @settings(max_examples=50)
 @given(data=st.data())
 def test_any_broken_checkpoint_is_refused_in_one_line_or_used(base_checkpoint, use, data):
-    folder = example_folder(data.draw(broken_checkpoints(base_checkpoint)))
+    folder = example_folder(data.draw(broken_checkpoints(read_bytes(base_checkpoint))))
     try:
         run_and_check([*BASE, *use], folder)
     finally:

@@ -1,9 +1,12 @@
 """The benchmarks import main.py's internals, so a change there can break them unseen: the ones
 that the README's tables of time, steps and ablations come from run here on a tiny budget."""
+import contextlib
+import io
 import json
 import math
 import os
 import re
+import runpy
 import sys
 
 import gymnasium as gym
@@ -12,7 +15,7 @@ import torch
 
 import main
 from plumbing import checkpoints
-from conftest import ROOT, TINY, run_main
+from conftest import ROOT, TINY, Ran, main_in_process
 
 sys.path.insert(0, os.path.join(ROOT, 'benchmarks'))   # the tests below call two benchmarks' functions
 import first_threshold  # noqa: E402
@@ -21,11 +24,27 @@ import optimum  # noqa: E402
 
 
 def run_benchmark(name, args, cwd):
-    return run_main(args, cwd, script=f'benchmarks/{name}')
+    """`python benchmarks/NAME args...` in this process, in the folder cwd: its exit status and
+    what it printed (a benchmark is a script: its own Python start-up buys these tests nothing)."""
+    path = os.path.join(ROOT, 'benchmarks', name)
+    out, err = io.StringIO(), io.StringIO()
+    argv, previous, status = sys.argv, os.getcwd(), 0
+    sys.argv = [path, *args]
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            runpy.run_path(path, run_name='__main__')
+    except SystemExit as e:
+        status = e.code if isinstance(e.code, int) else 1
+    finally:
+        sys.argv = argv
+        os.chdir(previous)
+    return Ran(status, out.getvalue(), err.getvalue())
 
 
 def test_time_to_solve_runs_and_writes_nothing_where_it_is_run(tmp_path):
-    out = run_benchmark('time_to_solve.py', ['SEEDS=0', *TINY, 'TRAINING_EPISODES=100000',
+    out = run_benchmark('time_to_solve.py', ['SEEDS=0', '--heldout', '50', '--raw-steps', '5000', *TINY,
+                                             'TRAINING_EPISODES=100000',
                                              'MAX_ENV_STEPS=4000'], tmp_path)
     assert out.returncode == 0, out.stderr
     # the row of seed 0: never at -110 within 4,000 steps, stopped at the budget
@@ -75,7 +94,8 @@ def test_first_threshold_prints_a_row_per_seed_and_writes_nothing_where_it_is_ru
 
 
 def test_where_time_goes_runs(tmp_path):
-    out = run_benchmark('where_time_goes.py', ['--rounds', '1', '--steps', '800'], tmp_path)
+    out = run_benchmark('where_time_goes.py', ['--rounds', '1', '--steps', '800', '--batch', '1',
+                                               '--late-repeats', '5'], tmp_path)
     assert out.returncode == 0, out.stderr
     parts = dict(re.findall(r'^  (full|no forward pass|no forward, no record) +([\d.]+)$',
                             out.stdout, re.MULTILINE))
@@ -104,7 +124,8 @@ def test_throughput_workers_count_their_steps(tmp_path, kind):
 
 
 def test_ablations_runs_a_row_and_measures_the_raw_env(tmp_path):
-    out = run_benchmark('ablations.py', ['ROWS=4', *TINY, 'TRAINING_EPISODES=100000',
+    out = run_benchmark('ablations.py', ['ROWS=4', '--heldout', '50', '--raw-steps', '5000', *TINY,
+                                         'TRAINING_EPISODES=100000',
                                          'MAX_ENV_STEPS=4000'], tmp_path)
     assert out.returncode == 0, out.stderr
     assert re.search(r'^\| no entropy bonus \| ENTROPY_COEF=0 \| 0 \| never \| 0\.00M \| \d+ \| '
@@ -114,11 +135,11 @@ def test_ablations_runs_a_row_and_measures_the_raw_env(tmp_path):
 
 
 def test_lstm_onednn_runs(tmp_path):
-    out = run_benchmark('lstm_onednn.py', ['--rounds', '1', '--steps', '400'], tmp_path)
+    out = run_benchmark('lstm_onednn.py', ['--rounds', '1', '--steps', '400', '--length', '300'], tmp_path)
     assert out.returncode == 0, out.stderr
     collection = re.search(r'collection, 4 envs .*: oneDNN off \(main.py\) +([\d.]+), on +([\d.]+): '
                            r'x[\d.]+$', out.stdout, re.MULTILINE)
-    update = re.search(r'update, 4 episodes of 5,000 steps: oneDNN on \(main.py\) +([\d.]+), '
+    update = re.search(r'update, 4 episodes of 300 steps: oneDNN on \(main.py\) +([\d.]+), '
                        r'off +([\d.]+): x[\d.]+$', out.stdout, re.MULTILINE)
     assert collection and update, out.stdout
     assert all(float(x) > 0 for x in (*collection.groups(), *update.groups()))
@@ -128,8 +149,8 @@ def test_lstm_onednn_runs(tmp_path):
 def tiny_checkpoint(tmp_path, action_repeat):
     """The path of a model trained by a tiny run of main.py."""
     model = tmp_path / 'm.pth'
-    trained = run_main([*TINY, f'ACTION_REPEAT={action_repeat}', f'MODEL_PATH={model}',
-                        'SAVE_VIDEO=False'], tmp_path)
+    trained = main_in_process([*TINY, f'ACTION_REPEAT={action_repeat}', f'MODEL_PATH={model}',
+                               'SAVE_VIDEO=False'], tmp_path)
     assert trained.returncode == 0, trained.stderr
     return model
 
@@ -146,8 +167,8 @@ def test_heldout_scores_a_checkpoint_as_it_was_trained(tmp_path):
     assert float(score[1]) == round(want['mean'], 2)
 
 
-def test_collapsed_reads_a_checkpoint_as_resume_would_and_leaves_it_as_it_was(tmp_path):
-    model = tiny_checkpoint(tmp_path, action_repeat=8)
+def test_collapsed_reads_a_checkpoint_as_resume_would_and_leaves_it_as_it_was(tiny_model, tmp_path):
+    model = tiny_model               # TINY holds each action for 8 env steps, as the defaults do
     before, files = model.read_bytes(), sorted(tmp_path.rglob('*'))
     out = run_benchmark('collapsed.py', [str(model), '--updates', '10'], tmp_path)
     assert out.returncode == 0, out.stderr
@@ -194,8 +215,8 @@ def test_optimum_finds_nothing_shorter_than_what_it_found():
     assert optimum.shortest_actions(car, car.state, repeat=8, limit=steps - 1) is None
 
 
-def test_optimum_compares_a_checkpoint_start_by_start(tmp_path):
-    model = tiny_checkpoint(tmp_path, action_repeat=8)
+def test_optimum_compares_a_checkpoint_start_by_start(tiny_model, tmp_path):
+    model = tiny_model
     out = run_benchmark('optimum.py', [str(model), '--episodes', '4'], tmp_path)
     assert out.returncode == 0, out.stderr
     best = re.search(r'^MountainCar-v0, ACTION_REPEAT=8, .*: the best return on each of 4 held-out '

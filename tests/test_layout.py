@@ -10,7 +10,7 @@ import jupytext
 import torch
 
 import main
-from conftest import ROOT
+from conftest import ROOT, load_main, main_in_process
 from plumbing import files
 from plumbing.command_line import flag_origin_lines
 
@@ -32,10 +32,11 @@ def edited(source, lines):
 
 
 def copy_of_main(folder, lines):
-    """main.py with its flags' lines edited, in folder, beside (a link to) the package."""
+    """main.py with its flags' lines edited, in folder, imported as a module of its own (the
+    package it imports is the repository's)."""
     with open(os.path.join(ROOT, 'main.py'), encoding='utf-8') as f:
         (folder / 'main.py').write_text(edited(f.read(), lines), encoding='utf-8')
-    os.symlink(os.path.join(ROOT, 'plumbing'), folder / 'plumbing')
+    return load_main(folder / 'main.py', f'edited_main_{folder.name}')
 
 
 def run_python(args, cwd):
@@ -45,8 +46,8 @@ def run_python(args, cwd):
 
 
 def test_an_edit_of_main_py_trains_with_the_edited_values_and_says_so(tmp_path):
-    copy_of_main(tmp_path, {**TINY_LINES, 'POLICY': "'lstm'", 'LEARNING_RATE': '1e-3'})
-    result = run_python(['main.py'], tmp_path)
+    edited_main = copy_of_main(tmp_path, {**TINY_LINES, 'POLICY': "'lstm'", 'LEARNING_RATE': '1e-3'})
+    result = main_in_process([], tmp_path, edited_main)
     assert result.returncode == 0, result.stderr
     assert 'Training with lr=0.001, ' in result.stdout
     assert ("main.py's own line, over the POLICY=lstm variant: LEARNING_RATE=0.001 "
@@ -63,13 +64,9 @@ def test_an_edit_of_main_py_trains_with_the_edited_values_and_says_so(tmp_path):
 
 
 def test_a_variant_chosen_in_the_file_applies_to_the_lines_left_alone(tmp_path):
-    copy_of_main(tmp_path, {'POLICY': "'lstm'"})
-    result = run_python(['-c', "import main; c = main.parse_flags([]); "
-                               "print(c['LEARNING_RATE'], c['EPISODES_PER_UPDATE'], c.origins['LEARNING_RATE'])"],
-                        tmp_path)
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.split() == [str(LSTM['LEARNING_RATE']), str(LSTM['EPISODES_PER_UPDATE']),
-                                     'the', 'POLICY=lstm', 'variant']
+    config = copy_of_main(tmp_path, {'POLICY': "'lstm'"}).parse_flags([])
+    assert (config['LEARNING_RATE'], config['EPISODES_PER_UPDATE'], config.origins['LEARNING_RATE']) == \
+        (LSTM['LEARNING_RATE'], LSTM['EPISODES_PER_UPDATE'], 'the POLICY=lstm variant')
 
 
 def test_every_variant_is_written_against_the_values_of_the_lines_above_it():
@@ -86,7 +83,7 @@ def test_the_command_line_wins_over_a_variant_and_the_run_says_where_each_flag_c
             f'MODEL_PATH={tmp_path}/m.pth', 'TRAINING_EPISODES=4']
     config = main.parse_flags(args)
     assert config['ENTROPY_COEF'] == 0.01 and config['LEARNING_RATE'] == LSTM['LEARNING_RATE']
-    result = run_python([os.path.join(ROOT, 'main.py'), *args], tmp_path)
+    result = main_in_process(args, tmp_path)
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     start = lines.index("Flags not as main.py's lines set them:")
@@ -102,8 +99,8 @@ def test_the_command_line_wins_over_a_variant_and_the_run_says_where_each_flag_c
 def test_a_run_says_which_flags_a_params_file_set(tiny, tmp_path):
     params = tmp_path / 'params.pkl'
     files.save_params_file(str(params), {'LEARNING_RATE': 0.002, 'GAMMA': 0.99})
-    result = run_python([os.path.join(ROOT, 'main.py'), *tiny, 'LOAD_PARAMS=True', f'PARAMS_PATH={params}',
-                         f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
+    result = main_in_process([*tiny, 'LOAD_PARAMS=True', f'PARAMS_PATH={params}',
+                              f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert f"Training with the tuned flags from {params}: LEARNING_RATE=0.002, GAMMA=0.99" in result.stdout
     summary = result.stdout.split('Summary:\n')[1].splitlines()[0]

@@ -89,7 +89,8 @@ def test_a_continuous_run_end_to_end_and_its_checkpoint_evaluated_as_trained(tmp
     assert 'MountainCarContinuous-v0 threshold of 90' in result.stdout
     assert isinstance(main.load_policy(str(model)), main.ContinuousPolicyNetwork)
     # the flags now say MountainCar-v0; the checkpoint says what it was trained on
-    result = main_in_process(['TRAIN=False', f'MODEL_PATH={model}', f'VIDEO_PATH={tmp_path}/v.mp4'], tmp_path)
+    result = main_in_process(['TRAIN=False', f'MODEL_PATH={model}', f'VIDEO_PATH={tmp_path}/v.mp4',
+                              'EVAL_EPISODES=3'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'ContinuousPolicyNetwork on MountainCarContinuous-v0' in result.stdout
     assert 'MountainCarContinuous-v0 threshold of 90' in result.stdout
