@@ -122,6 +122,9 @@ def run_and_check(args, folder):
     before = snapshot(folder)
     ran = main_in_process(args, folder)
     lines = ran.stderr.strip().splitlines()
+    # whatever the outcome, what is not a file stays what it is (nothing renamed over a FIFO)
+    assert stat.S_ISFIFO(os.lstat(os.path.join(folder, 'a_fifo')).st_mode), args
+    assert os.path.isdir(os.path.join(folder, 'a_folder')), args
     if ran.returncode == 2:
         assert len(lines) == 1 and lines[0].startswith('main.py: error: ') and '=' in lines[0], ran
         assert 'Training on' not in ran.stdout, ran.stdout

@@ -1,12 +1,15 @@
-"""Nothing lost: two runs on one folder (a lock beside each file a run writes), and path flags
-that name a folder where a file is wanted."""
+"""Nothing lost: two runs on one folder (a lock beside each file a run writes), path flags that
+name a folder, a FIFO or a device where a file is wanted, and videos the writer cannot encode."""
 import csv
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
 
+import imageio.v2 as imageio
+import numpy as np
 import pytest
 import torch
 
@@ -111,3 +114,35 @@ def test_a_folder_to_evaluate_is_named_as_a_folder(tmp_path):
     result = main_in_process(['TRAIN=False', f'MODEL_PATH={tmp_path}'], tmp_path)
     assert result.returncode == 2 and 'MODEL_PATH=' in result.stderr and 'is a folder' in result.stderr
     assert 'no such file' not in result.stderr
+
+
+@pytest.mark.parametrize('flag', ['MODEL_PATH', 'LOG_PATH', 'CURVE_PATH', 'VIDEO_PATH', 'PARAMS_PATH', 'STORAGE'])
+def test_a_path_flag_that_names_a_fifo_is_refused_before_any_work_and_left_as_it_is(tiny, tmp_path, flag):
+    # a FIFO stands for every file that is not a regular one (/dev/null, /dev/full, a socket):
+    # a whole-or-nothing write would rename its temporary file over it
+    fifo = tmp_path / ('study.log' if flag == 'STORAGE' else 'out.mp4')
+    os.mkfifo(fifo)
+    study = ['FINETUNE=True', 'TRAIN=False'] if flag in ('PARAMS_PATH', 'STORAGE') else []
+    result = main_in_process([*tiny, *study, f'{flag}={fifo}'], tmp_path)
+    assert result.returncode == 2
+    assert result.stderr == (f"main.py: error: {flag}={fifo}: is not a regular file (a device, a "
+                             f"FIFO or a socket); give the path of a file\n")
+    assert 'Training on' not in result.stdout and 'Optimizing' not in result.stdout
+    assert os.listdir(tmp_path) == [fifo.name] and stat.S_ISFIFO(os.lstat(fifo).st_mode)
+
+
+@pytest.mark.parametrize('path', ['model/car.webm', 'model/car', 'model/car.mp4.bak'])
+def test_a_video_path_the_writer_cannot_encode_is_refused_before_any_work(tiny, tmp_path, path):
+    result = main_in_process([*tiny, f'VIDEO_PATH={path}'], tmp_path)
+    assert result.returncode == 2 and result.stderr.startswith(f"main.py: error: VIDEO_PATH={path}: a video is written as")
+    assert len(result.stderr.splitlines()) == 1 and os.listdir(tmp_path) == []
+    # with SAVE_VIDEO=False no video is written, and VIDEO_PATH is not read
+    assert main_in_process([*tiny, f'VIDEO_PATH={path}', 'SAVE_VIDEO=False', 'MAX_ENV_STEPS=500'],
+                           tmp_path).returncode == 0
+
+
+@pytest.mark.parametrize('path', ['model/car.mkv', 'model/car.GIF'])
+def test_every_video_suffix_it_accepts_is_written(tmp_path, path):
+    frames = [np.full((400, 600, 3), i, dtype=np.uint8) for i in range(0, 250, 50)]
+    files.write_video(str(tmp_path / path), frames, fps=30)
+    assert len(imageio.mimread(tmp_path / path)) in (len(frames), len(frames[::2]))   # a GIF: every other

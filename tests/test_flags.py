@@ -54,6 +54,13 @@ def test_values_are_typed_by_the_default():
     ('LR_HALF_LIFE=0', 'LR_HALF_LIFE=0.0: must be > 0 env steps, or None'),
     ('MAX_GRAD_NORM=-1', 'MAX_GRAD_NORM=-1.0: must be > 0, or None'),
     ('ADAM_BETA1=1', 'ADAM_BETA1=1.0: must be in [0, 1)'),
+    ('ENTROPY_COEF=inf', 'ENTROPY_COEF=inf: must be a finite number'),
+    ('LEARNING_RATE=nan', 'LEARNING_RATE=nan: must be a finite number'),
+    ('SEED=4294967296', 'SEED=4294967296: must be in 0 .. 2^32 - 1'),
+    ('THREADS=65', 'THREADS=65: must be at most 64'),
+    ('ACTION_REPEAT=1001', 'ACTION_REPEAT=1001: must be at most 1,000'),
+    ('VALUE_UPDATES=101', 'VALUE_UPDATES=101: must be at most 100'),
+    ('TEST_SEED=-1', 'TEST_SEED=-1: must be >= 0'),
 ])
 def test_bad_flags_are_refused(arg, words):
     with pytest.raises(UsageError, match=None) as error:

@@ -720,3 +720,32 @@ def test_on_a_terminal_a_progress_bar_runs_under_the_lines(tiny, tmp_path):
     text = output.decode(errors='replace')
     assert '%|' in text and 'step/s' in text          # tqdm's bar
     assert 'steps ' in text and 'Summary:' in text     # the lines, as without a terminal
+
+
+@pytest.mark.parametrize('flag, value, saved', [('NUM_ENVS', '8', '4'), ('NUM_ENVS', '2', '4'),
+                                                ('HIDE_VELOCITY', 'True', 'False'), ('SCALE_OBS', 'False', 'True'),
+                                                ('ACTION_REPEAT', '4', '8'), ('TRAIN_TIME_LIMIT', '500', '300'),
+                                                ('HIDDEN_DIM', '64', '128')])
+def test_resume_refuses_a_flag_that_built_the_networks_or_the_saved_state(tiny, tiny_model, tmp_path, flag, value, saved):
+    before = tiny_model.read_bytes()
+    result = main_in_process([*tiny, 'RESUME=True', f'MODEL_PATH={tiny_model}', 'SAVE_VIDEO=False',
+                              f'{flag}={value}'], tmp_path)
+    assert result.returncode == 2, result.stdout
+    assert result.stderr == (f"main.py: error: RESUME: {tiny_model} was trained with {flag}={saved}, "
+                             f"which built its networks or the state it saved; give {flag}={saved}, "
+                             f"or start afresh with RESUME=False\n")
+    assert 'Resuming' not in result.stdout and 'Training on' not in result.stdout
+    assert tiny_model.read_bytes() == before and os.listdir(tmp_path) == ['m.pth']
+
+
+def test_resume_goes_on_with_other_rates_and_says_so(tiny, tiny_model, tmp_path):
+    result = main_in_process([*tiny, 'RESUME=True', f'MODEL_PATH={tiny_model}', 'SAVE_VIDEO=False',
+                              'LEARNING_RATE=1e-3', 'ADAM_BETA1=0.9', 'TRAINING_EPISODES=20'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    [resumed] = [line for line in result.stdout.splitlines() if line.startswith('Resuming from')]
+    assert "; flags not as it was trained: TRAINING_EPISODES=20 (the checkpoint's: 16), " in resumed
+    assert "LEARNING_RATE=0.001 (the checkpoint's: 0.00269)" in resumed
+    assert "ADAM_BETA1=0.9 (the checkpoint's: 0.5)" in resumed
+    resumed_run = torch.load(tiny_model, weights_only=True)
+    assert [g['betas'] for g in resumed_run['optimizer']['param_groups']] == [(0.9, 0.999)]
+    assert [g['betas'] for g in resumed_run['value_optimizer']['param_groups']] == [(0.9, 0.999)]
