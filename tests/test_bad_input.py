@@ -151,6 +151,22 @@ def test_every_flag_with_any_value_is_refused_in_one_line_or_runs(base_checkpoin
         shutil.rmtree(folder)
 
 
+# Every kind of path there is, for every path flag (drawn at random, 4 examples of a flag might
+# miss one): missing, empty, a folder, a FIFO (as /dev/null is not a file), under a file, in a
+# folder still to be made, and what its suffix makes it (.log: a journal; .webm: no video here)
+KINDS_OF_PATH = ['', 'a_folder', 'a_folder/', 'a_fifo', 'a_file/x', 'new_folder/x.mp4', 'x.log', 'x.webm']
+
+
+@pytest.mark.parametrize('path', KINDS_OF_PATH)
+@pytest.mark.parametrize('name', PATH_FLAGS)
+def test_every_path_flag_with_every_kind_of_path_is_refused_in_one_line_or_runs(base_checkpoint, name, path):
+    folder = example_folder(base_checkpoint)
+    try:
+        run_and_check([*BASE, *WHEN_DRAWN.get(name, []), f'{name}={path}'], folder)
+    finally:
+        shutil.rmtree(folder)
+
+
 @pytest.mark.parametrize('name', [n for n in main.FLAGS if n != 'RESUME'])
 @settings(max_examples=3)
 @given(data=st.data())
