@@ -9,8 +9,10 @@ Run:   python main.py                      (train, evaluate, save model/model.pt
 A laptop CPU teaches the car to cross the mountain by the Gym criterion (a greedy mean return
 >= -110 on the standard 200-step env) in seconds, and stops at a confirmed -100 in under a
 minute. The file follows the article's sections, each a `# %%` cell (a notebook in VS Code,
-PyCharm, Spyder or jupytext). All that a run learns with is here, each departure from the article
-with its reason; the package plumbing/ holds the rest of a real run (files, logs, the study's store).
+PyCharm, Spyder or jupytext). The algorithm is here, each departure from the article with its
+reason, and so is the run's loop with its schedule and stop rule; the env a default run steps is
+gymnasium's MountainCar-v0 on arrays (plumbing/envs.py, named in 4.5), and the package plumbing/
+holds the rest of a real run (the command line, files, logs, the study's store).
 """
 
 import contextlib
@@ -32,7 +34,8 @@ from torch.distributions import Categorical, Independent, Normal
 from plumbing import checkpoints, command_line, errors, files, preflight, progress, training_log
 from plumbing import study as studies
 from plumbing.cpu import choose_device, onednn, torch_threads
-from plumbing.envs import action_dim, gym_make, make_envs, observed, reward_threshold, wrapper
+from plumbing.envs import (ActionRepeat, action_dim, gym_make, make_envs, observed, reward_threshold,
+                           wrapper)
 from plumbing.episodes import EpisodeRecorder, chunks, recent_steps
 from plumbing.training_run import TrainingRun
 
@@ -119,7 +122,7 @@ FLAGS = command_line.flag_names(globals())
 # The variants: another ENV_ID or POLICY was measured with other values of some flags, written
 # FLAG: (its value above, the variant's). A variant sets a flag only while its line above holds the
 # first value, so an edit of yours always wins; a run prints what set each flag. All keep the study's
-# levers off; the CNN's 8 envs update per 4 episodes or 512 env steps, the others' 4 per 8 or 1,024.
+# levers off (LEVERS_OFF), with the batch shapes of their measured runs: EIGHT_ENVS or FOUR_ENVS_HOLDING_4.
 LEVERS_OFF = {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'MAX_GRAD_NORM': (2.0, None),
               'LR_HALF_LIFE': (400_000, None)}
 EIGHT_ENVS = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.998), 'ENTROPY_COEF': (0.0421, 0.0483),
@@ -135,7 +138,7 @@ VARIANTS = {
     ('ENV_ID', 'MountainCarContinuous-v0'): {
         **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 1), 'STOP_RETURN': (-100.0, 93.0),
         'CONFIRM_EPISODES': (1000, 500), 'EVAL_GIVE_UP': (True, False)},
-    # the LSTM: smaller steps, more entropy, bigger batches; a stop at -105 (500 episodes), in 20 min
+    # the LSTM: smaller steps, more entropy, bigger batches; a stop at -105 (500 episodes), a 20 min cap
     ('POLICY', 'lstm'): {**FOUR_ENVS_HOLDING_4, 'LEARNING_RATE': (2.69e-3, 6e-4),
                          'ENTROPY_COEF': (0.0421, 0.02), 'EPISODES_PER_UPDATE': (8, 16),
                          'UPDATE_STEPS': (256, 4096), 'STOP_RETURN': (-100.0, -105.0),
@@ -346,7 +349,7 @@ class CNNPolicyNetwork(PolicyNetwork):
     """3.1.1: pi(a|frames; theta), a convolutional network over the env's last two frames, gray
     and 8 times smaller (plumbing/envs.py; in training, gymnasium's own frames from a table): one
     shows where the car is, two where it is going. Smaller than the article's (the Atari network's
-    32, 64, 64 filters and 512 units: 2.4M multiply-adds a frame here, against 0.7M) for a CPU."""
+    32, 64, 64 filters and 512 units) for a CPU: a fraction of its multiply-adds a frame."""
     frames = True
 
     def __init__(self, frame_shape, action_dim, hidden_dim=128):
@@ -389,9 +392,11 @@ POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyN
 
 
 def compute_discounted_rewards(rewards, gamma, final_value=0.0):
-    """3.2.2: the return G_t = sum_k gamma^k r_{t+k} for every step t of an episode, in one backward
-    pass (the article summed the series afresh at every step, O(T^2): minutes for a long episode).
-    gamma: GAMMA^ACTION_REPEAT, one held action's; final_value: G_T, 0 at the goal, V(s_T) at a cut."""
+    """3.2.2: the return G_t = sum_{j=0}^{T-1-t} gamma^j r_{t+j} + gamma^(T-t) G_T for every step t
+    of an episode of T steps, in one backward pass (the article summed the series afresh at every
+    step, O(T^2): minutes for a long episode). gamma: GAMMA^ACTION_REPEAT, one held action's (the
+    rewards of the env steps inside a hold, summed into r_t, are not discounted among themselves);
+    final_value: G_T, 0 at the goal, V(s_T) * RETURN_SCALE at a cut (BOOTSTRAP_CUT)."""
     returns = np.empty(len(rewards), dtype=np.float32)
     cumulative_reward = final_value
     for t in reversed(range(len(rewards))):
@@ -441,9 +446,9 @@ def compute_advantages(returns, baseline, normalize):
 
 @torch.no_grad()
 def final_values(episodes, value_network, config, device):
-    """G_T of every episode: 0 where it reached the goal, V(s_T) where the training time limit
-    cut it (BOOTSTRAP_CUT). A time limit is not the task's end: counting the missing tail as 0
-    makes the last few hundred steps before a cut look nearly free."""
+    """G_T of every episode: 0 where it reached the goal, V(s_T) * RETURN_SCALE where the training
+    time limit cut it (BOOTSTRAP_CUT, with BASELINE: else 0). A time limit is not the task's end:
+    counting the missing tail as 0 makes the last few hundred steps before a cut look nearly free."""
     values = [0.0] * len(episodes)
     cut = [i for i, e in enumerate(episodes) if not e.terminated]
     if config['BOOTSTRAP_CUT'] and config['BASELINE'] and cut:
@@ -462,10 +467,14 @@ def average_into(average, network, weight):
 
 
 class REINFORCE:
-    """4.3: Monte-Carlo policy gradient (Williams, 1992), with a learned baseline. Each update
-    uses the episodes finished since the last: EPISODES_PER_UPDATE, or fewer holding UPDATE_STEPS:
-        grad J(theta) ~ mean_t grad log pi(a_t|s_t) * (G_t - b(s_t)),
-        G_t = r_t + gamma^k * G_{t+1},  k = ACTION_REPEAT env steps in an agent's step t"""
+    """4.3: Monte-Carlo policy gradient (Williams, 1992), with a learned baseline. An update takes
+    the episodes finished since the last (EPISODES_PER_UPDATE, or fewer holding UPDATE_STEPS) and
+    one Adam step, its gradient's norm clipped to MAX_GRAD_NORM, on update_policy's loss
+        loss = -mean_t[log pi(a_t|s_t) A_t] - ENTROPY_COEF mean_t H(pi(.|s_t)),  A_t = (D_t - mean D)
+        / (std D + 1e-8),  D_t = G_t - V(s_t) RETURN_SCALE,  G_t = r_t + gamma^k G_{t+1}  (G_T: 0 at
+        the goal, V(s_T) RETURN_SCALE at a cut; A_t = 0 in a batch without a success),
+    t an action held k = ACTION_REPEAT env steps, r_t their rewards' sum. With A_t = G_t, k = 1 and
+    no entropy, this is the article's estimate, grad J ~ mean_t grad log pi(a_t|s_t) G_t."""
 
     def __init__(self, envs, policy_network, value_network, config, device):
         self.envs, self.config, self.device = envs, config, device
@@ -495,11 +504,12 @@ class REINFORCE:
         """Collect, update, evaluate, stop: until STOP_RETURN is confirmed or a budget is spent;
         returns the evaluations (the article: the mean training reward, which its 4.4 scored). Not
         a print per episode, a save every 5 and gc.collect(): a line and a checkpoint with each
-        evaluation (TrainingRun, plumbing/training_run.py: budgets, lines, log, Ctrl-C)."""
-        config = self.config
-        with TrainingRun(self, (max_episodes, max_env_steps, max_seconds), save_model, quiet, log,
-                         on_evaluation) as run:
-            while not run.over:               # until solved, or a budget is spent
+        evaluation (TrainingRun, plumbing/training_run.py: lines, log, checkpoints, Ctrl-C)."""
+        config, interval = self.config, self.config['EVAL_INTERVAL']
+        # at multiples of EVAL_INTERVAL env steps: runs of any batch size evaluate at the same points
+        next_evaluation = (self.env_steps // interval + 1) * interval
+        with TrainingRun(self, max_env_steps, save_model, quiet, log, on_evaluation) as run:
+            while True:
                 run.stop_if_interrupted()     # Ctrl-C or SIGTERM stops the run here, between updates
                 # Collect: run the policy until enough episodes have finished ...
                 episodes = self.collect_episodes(config['EPISODES_PER_UPDATE'],
@@ -508,13 +518,20 @@ class REINFORCE:
                 # ... update it on them (none, once the step budget ran out mid-batch) ...
                 with torch_threads(config['THREADS']):
                     stats = self.update_policy(episodes) if episodes else None
-                # ... evaluate it at the first update after every EVAL_INTERVAL env steps ...
-                result = self.validate(pass_mark=run.pass_mark) if run.evaluation_due() else None
-                # ... and stop once an evaluation reaches STOP_RETURN and fresh seeds confirm it.
-                confirmation = self.confirm(result) if result is not None else None
+                seconds = run.seconds()       # of training so far
+                spent = (self.episode >= max_episodes or self.env_steps >= max_env_steps
+                         or seconds >= max_seconds)
+                # ... evaluate it at the first update past each EVAL_INTERVAL, and at the end ...
+                result = confirmation = None
+                if self.env_steps >= next_evaluation or spent:
+                    next_evaluation = (self.env_steps // interval + 1) * interval
+                    result = self.validate(pass_mark=run.pass_mark)
+                    # ... and stop once one reaches STOP_RETURN and fresh seeds confirm it.
+                    confirmation = self.confirm(result)
                 solved = confirmation is not None and confirmation['mean'] >= config['STOP_RETURN']
-                run.after_update(episodes, stats, result, confirmation, solved)
-        return self.history
+                run.after_update(episodes, stats, result, confirmation, solved, spent)
+                if solved or spent:
+                    return self.history
 
     def confirm(self, result):
         """The stop rule's check of an evaluation at STOP_RETURN or above: CONFIRM_EPISODES more on
@@ -547,7 +564,7 @@ class REINFORCE:
             if self.env_steps >= max_env_steps:
                 return []
             # REINFORCE: a_t ~ pi(.|s_t), then the env's s_{t+1} and r_t. ADDED: in every env at
-            # once, each action held for ACTION_REPEAT env steps (ActionRepeat, in 4.5).
+            # once, each action held for ACTION_REPEAT env steps (the training envs, in 4.5).
             actions = self.sample_actions(self.observations)
             next_observations, rewards, terminated, truncated, env_steps = self.envs.step(actions)
             self.env_steps += int(env_steps.sum())
@@ -601,8 +618,9 @@ class REINFORCE:
         advantages = compute_advantages(returns, baseline, config['NORMALIZE_ADVANTAGES'])
         if config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
             # ADDED: every episode was cut before the goal, so the returns differ only by noise,
-            # which standardising would blow up into full-size steps that push pi anywhere; the
-            # entropy bonus alone pulls pi back toward uniform, whose random walk reaches the goal.
+            # which standardising would blow up into full-size steps that push pi anywhere. A_t = 0:
+            # pi's step follows the entropy bonus alone, back toward uniform, whose random walk
+            # reaches the goal (V and the average still update on the batch).
             advantages = torch.zeros_like(advantages)
         if config['MAX_LAG'] is not None:     # ADDED: learn only from recent steps (MAX_LAG)
             advantages = advantages * recent_steps(episodes, self.updates, config['MAX_LAG']).to(self.device)
@@ -818,39 +836,23 @@ def load_params(path, config):
 # %% 4.5 Running the training process: the device, the env, the networks, the trainer
 
 
-class ActionRepeat(gym.Wrapper):
-    """ADDED (ACTION_REPEAT, README: How it works): one step of the agent is `repeat` steps of the env
-    with the same action, fewer where the episode ends first; r_t is the sum of their rewards, and
-    info['env_steps'] says how many (the article acted every env step; the time limit and reward
-    still count env steps). film: a list that, when given, gets each env step's frame (the video)."""
-
-    def __init__(self, env, repeat):
-        super().__init__(env)
-        self.repeat, self.film = repeat, None
-
-    def step(self, action):
-        total = 0.0
-        for env_steps in range(1, self.repeat + 1):
-            observation, reward, terminated, truncated, info = self.env.step(action)
-            total += reward                       # r_t: the held steps' rewards, summed
-            if self.film is not None:
-                self.film.append(self.env.render())
-            if terminated or truncated:
-                break
-        return observation, total, terminated, truncated, {**info, 'env_steps': env_steps}
-
-
 def make_env(env_id, frames=False, action_repeat=1, **kwargs):
     """One env (the article: gym.make('MountainCar-v0', render_mode=RENDER_MODE)), each action held
-    for action_repeat env steps. frames=True: it observes its own rendered frames (POLICY='cnn');
-    a Gaussian's actions are clipped to the action space (plumbing/envs.py). kwargs: gym.make's."""
+    for action_repeat env steps (ADDED: ACTION_REPEAT; ActionRepeat, plumbing/envs.py, sums the
+    held steps' rewards into r_t and counts the time limit in env steps; the article acted every
+    env step). frames=True: it observes its own rendered frames (POLICY='cnn'); a Gaussian's
+    actions are clipped to the action space (plumbing/envs.py). kwargs: gym.make's."""
     return observed(ActionRepeat(gym_make(env_id, frames, **kwargs), action_repeat), frames)
 
 
 def make_training_envs(config):
     """NUM_ENVS envs of ENV_ID (the article: env = gym.make('MountainCar-v0')). TRAIN_TIME_LIMIT
     replaces the 200-step limit in training only: in 200 steps a random policy almost never
-    reaches the flag, so every return is -200. The env checker stays on in evaluations only."""
+    reaches the flag, so every return is -200. The env checker stays on in evaluations only.
+    VECTOR_ENV=True steps MountainCarVector (plumbing/envs.py): gymnasium's own equations for each
+    car, v <- clip(v + (a-1) force - cos(3p) gravity), p <- clip(p + v) (car_step_one), held for
+    ACTION_REPEAT steps as ActionRepeat holds an action: gymnasium's numbers to the bit, without its
+    wrappers' Python calls in every step (tests/test_envs.py, benchmarks/README.md: throughput)."""
     limit = config['TRAIN_TIME_LIMIT']
     return make_envs(config['NUM_ENVS'], make_env, config['ENV_ID'], frames=config['POLICY'] == 'cnn',
                      action_repeat=config['ACTION_REPEAT'], vector=config['VECTOR_ENV'],
@@ -921,8 +923,7 @@ def run(config):
             policy = train_policy(config, device, summary)
     else:
         policy = load_policy(config['MODEL_PATH']).to(device)
-        print(f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {policy.env_id}"
-              + (f", not ENV_ID's {config['ENV_ID']})" if config['ENV_ID'] != policy.env_id else ")"))
+        print(progress.loaded_line(config, policy))
         config = config.updated({'ENV_ID': policy.env_id}, config['MODEL_PATH'])   # trained on it
     evaluate_and_film(policy, config, device, summary)
     return summary

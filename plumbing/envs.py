@@ -1,6 +1,7 @@
 """The environments behind one interface: gymnasium's envs (GymnasiumEnvs, with the frames that
-POLICY='cnn' sees), and MountainCar-v0's cars as numpy arrays (the vector env), their frames
-looked up in a table of gymnasium's own.
+POLICY='cnn' sees, each action held by ActionRepeat), and MountainCar-v0's cars as numpy arrays
+(the vector env, which holds its cars' actions the same way), their frames looked up in a table
+of gymnasium's own.
 
 make_envs(n, make_env, ...) gives either a MountainCarVector or a GymnasiumEnvs of main.py's
 make_env; both have reset(seeds), step(actions, which=None) -> observations, rewards,
@@ -102,10 +103,34 @@ def frame_table(env_id):
     return FrameTable(env_id)
 
 
+class ActionRepeat(gym.Wrapper):
+    """ACTION_REPEAT (README: How it works): one step of the agent is `repeat` steps of the env
+    with the same action, fewer where the episode ends first; r_t is the sum of their rewards, and
+    info['env_steps'] says how many (the article acted every env step; the time limit and reward
+    still count env steps). film: a list that, when given, gets each env step's frame (the video).
+    It holds the action of gymnasium's envs (main.py's make_env): the final evaluation's, the
+    video's, and with VECTOR_ENV=False training's; MountainCarVector holds its cars' the same way."""
+
+    def __init__(self, env, repeat):
+        super().__init__(env)
+        self.repeat, self.film = repeat, None
+
+    def step(self, action):
+        total = 0.0
+        for env_steps in range(1, self.repeat + 1):
+            observation, reward, terminated, truncated, info = self.env.step(action)
+            total += reward                       # r_t: the held steps' rewards, summed
+            if self.film is not None:
+                self.film.append(self.env.render())
+            if terminated or truncated:
+                break
+        return observation, total, terminated, truncated, {**info, 'env_steps': env_steps}
+
+
 def make_envs(n, make_env, env_id, frames=False, action_repeat=1, vector=False, **kwargs):
     """n envs of env_id behind one interface: with vector=True, MountainCar-v0's cars as numpy
-    arrays (MountainCarVector: gymnasium's physics, and the action hold of main.py's
-    ActionRepeat, for all cars at once; with frames=True, MountainCarFrames, whose frames come
+    arrays (MountainCarVector: gymnasium's physics, and the action hold of ActionRepeat, for all
+    cars at once; with frames=True, MountainCarFrames, whose frames come
     from a FrameTable); else n gymnasium envs of make_env (main.py's)."""
     if vector and env_id == MountainCarVector.ENV_ID and not kwargs.get('render_mode'):
         cars = MountainCarFrames if frames else MountainCarVector
@@ -170,7 +195,7 @@ class MountainCarVector:
     """VECTOR_ENV: MountainCar-v0's cars stepped together, as gymnasium's env steps one:
     gymnasium's own physics (MountainCarEnv.step, its constants read from it), the floats added
     in its order so that every car lands on the bits gymnasium's env gives, with its time limit,
-    main.py's ActionRepeat (each action held for action_repeat env steps) and each car's own
+    ActionRepeat's hold (each action held for action_repeat env steps) and each car's own
     generator for its starts, seeded as gymnasium seeds it (tests/test_envs.py checks all of it
     against gymnasium's envs). Up to FEW_CARS cars (training's) step car by car in Python floats
     (step_one), more (an evaluation's hundreds) in numpy arrays, all at once. A run is the same to

@@ -123,6 +123,13 @@ def training_line(config):
             + (f" or {config['UPDATE_STEPS']:,} steps" if config['UPDATE_STEPS'] else ""))
 
 
+def loaded_line(config, policy):
+    """What TRAIN=False says of the checkpoint it evaluates: its network, and the env it was
+    trained on (evaluated on that one, whatever ENV_ID's line says)."""
+    return (f"Loaded model from {config['MODEL_PATH']} ({type(policy).__name__} on {policy.env_id}"
+            + (f", not ENV_ID's {config['ENV_ID']})" if config['ENV_ID'] != policy.env_id else ")"))
+
+
 def resuming_line(path, trainer, changed):
     """What a resumed run says before it starts: where it goes on from, and the flags not as the
     checkpoint was trained (checkpoints.resume_changes)."""

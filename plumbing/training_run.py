@@ -1,6 +1,6 @@
-"""What REINFORCE.train's loop does besides collecting, updating, evaluating and its stop rule:
-the budgets, the evaluation schedule, the history of evaluations, a checkpoint at every
-evaluation, the training log's rows, the progress lines and bar, and Ctrl-C or SIGTERM.
+"""What REINFORCE.train's loop does besides collecting, updating, evaluating, its schedule and
+its stop rule: the history of evaluations, a checkpoint at every evaluation, the training log's
+rows, the progress lines and bar, and Ctrl-C or SIGTERM.
 """
 import contextlib
 import time
@@ -14,36 +14,31 @@ class TrainingRun:
     """One call of REINFORCE.train, around its loop:
 
         with TrainingRun(trainer, ...) as run:
-            while not run.over:
+            while True:
                 run.stop_if_interrupted()
-                ... collect, update ...
-                result = trainer.validate(pass_mark=run.pass_mark) if run.evaluation_due() else None
-                ... confirmation, solved: the stop rule ...
-                run.after_update(episodes, stats, result, confirmation, solved)
+                ... collect, update; seconds = run.seconds(); a budget spent? ...
+                ... an evaluation due: result = trainer.validate(pass_mark=run.pass_mark), ...
+                run.after_update(episodes, stats, result, confirmation, solved, spent)
 
-    over: solved, or a budget spent. pass_mark: where an evaluation may give up (EVAL_GIVE_UP),
-    the lower of STOP_RETURN and the env's threshold, so that the log still shows when the
-    threshold was first reached. budgets: (most episodes, most env steps, most seconds);
-    save_model: checkpoint to MODEL_PATH at every evaluation; log: a TrainingLog, or None;
-    on_evaluation(record): called after each evaluation (an Optuna trial reports to its pruner
-    there)."""
+    pass_mark: where an evaluation may give up (EVAL_GIVE_UP), the lower of STOP_RETURN and the
+    env's threshold, so that the log still shows when the threshold was first reached.
+    max_env_steps: the bar's end; save_model: checkpoint to MODEL_PATH at every evaluation; log:
+    a TrainingLog, or None; on_evaluation(record): called after each evaluation (an Optuna trial
+    reports to its pruner there)."""
 
-    def __init__(self, trainer, budgets, save_model, quiet, log, on_evaluation):
+    def __init__(self, trainer, max_env_steps, save_model, quiet, log, on_evaluation):
         config = trainer.config
         self.trainer, self.save_model, self.log, self.on_evaluation = trainer, save_model, log, on_evaluation
-        self.max_episodes, self.max_env_steps, self.max_seconds = budgets
         self.threshold = reward_threshold(config['ENV_ID'])
         stop = config['STOP_RETURN']
         self.pass_mark = self.threshold if stop is None else min(self.threshold, stop)
-        self.next_evaluation = self.next_evaluation_step()
-        self.bar = Progress(min(self.max_env_steps, config['MAX_ENV_STEPS']), trainer.env_steps, quiet)
+        self.bar = Progress(min(max_env_steps, config['MAX_ENV_STEPS']), trainer.env_steps, quiet)
         self.started = time.perf_counter()
-        self.seconds, self.out_of_budget = 0.0, False   # as of the last update
+        self.elapsed = 0.0            # seconds of training, as of the last update
         self.recent = []              # episodes finished since the last printed line
         self.stats = {'entropy': float('nan'), 'lag': float('nan')}   # of the last update
         self.last_line = (self.started, trainer.env_steps)
         self.signals = []             # a Ctrl-C or SIGTERM, once there has been one
-        self.over = False
         self.exits = contextlib.ExitStack()
 
     def __enter__(self):
@@ -71,40 +66,30 @@ class TrainingRun:
                        f"steps. Saved model to {path} (RESUME=True goes on from there)")
         raise Interrupted(signum)
 
-    def evaluation_due(self):
-        """Whether to evaluate after the update just made: at the first update after every
-        EVAL_INTERVAL env steps, and once a budget is spent. (Reads the clock, once an update.)"""
-        trainer = self.trainer
-        self.seconds = time.perf_counter() - self.started
-        self.out_of_budget = (trainer.episode >= self.max_episodes or
-                              trainer.env_steps >= self.max_env_steps or self.seconds >= self.max_seconds)
-        return trainer.env_steps >= self.next_evaluation or self.out_of_budget
+    def seconds(self):
+        """Seconds of training so far (the clock read once an update; the log's rows keep it)."""
+        self.elapsed = time.perf_counter() - self.started
+        return self.elapsed
 
-    def next_evaluation_step(self):
-        """The next multiple of EVAL_INTERVAL: runs with other batch sizes evaluate at the same
-        points (the first update after each), which is where an Optuna pruner compares them."""
-        interval = self.trainer.config['EVAL_INTERVAL']
-        return (self.trainer.env_steps // interval + 1) * interval
-
-    def after_update(self, episodes, stats, result, confirmation, solved):
+    def after_update(self, episodes, stats, result, confirmation, solved, spent):
         """The update's row in the log and the bar; after an evaluation (result), its record, its
         line and the confirmation's, and the checkpoint. stats: update_policy's, None where no
-        update; confirmation: the stop rule's evaluation on fresh seeds, if there was one."""
+        update; confirmation: the stop rule's evaluation on fresh seeds, if there was one; spent:
+        whether a budget is (TRAINING_EPISODES, MAX_ENV_STEPS or MAX_TRAIN_SECONDS)."""
         self.recent += episodes
         if stats is not None:
             self.stats = stats
         if self.log is not None and episodes:
-            self.log.add_update(self.trainer, episodes, self.stats, self.seconds, result)
+            self.log.add_update(self.trainer, episodes, self.stats, self.elapsed, result)
         self.bar.update(self.trainer.env_steps, **({} if result is None else {
             'eval': f"{result['mean']:.1f}", 'success': f"{result['success']:.0%}"}))
         if result is not None:
-            self.after_evaluation(result, confirmation, solved)
+            self.after_evaluation(result, confirmation, solved, spent)
 
-    def after_evaluation(self, result, confirmation, solved):
+    def after_evaluation(self, result, confirmation, solved, spent):
         trainer = self.trainer
-        self.next_evaluation = self.next_evaluation_step()
         record = {'episode': trainer.episode, 'env_steps': trainer.env_steps,
-                  'seconds': self.seconds, 'updates': trainer.updates, **result, 'solved': solved}
+                  'seconds': self.elapsed, 'updates': trainer.updates, **result, 'solved': solved}
         trainer.history.append(record)
         if self.on_evaluation is not None:
             self.on_evaluation(record)
@@ -115,10 +100,9 @@ class TrainingRun:
             trainer.save_checkpoint(trainer.config['MODEL_PATH'])
         if self.log is not None:
             self.log.save()
-        if not solved and self.out_of_budget:
+        if not solved and spent:
             self.print("Stopping: the training budget is spent "
                        "(TRAINING_EPISODES, MAX_ENV_STEPS or MAX_TRAIN_SECONDS)")
-        self.over = solved or self.out_of_budget
 
     def print_evaluation(self, record):
         """The line of an evaluation, and a note the first time it reaches the env's threshold."""

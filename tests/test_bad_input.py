@@ -262,15 +262,18 @@ def broken_checkpoints(draw, checkpoint_bytes):
             flipped[i] ^= draw(st.integers(1, 255))
         return bytes(flipped)
     saved = torch.load(io.BytesIO(checkpoint_bytes), weights_only=True)
-    path = draw(st.sampled_from(entries(saved)))
+    top = draw(st.sampled_from(sorted(saved)))      # each part of the checkpoint as likely
+    path = draw(st.sampled_from([p for p in entries(saved) if p[0] == top]))
     new = draw(ENTRY_VALUES)          # None: the entry removed
     out = io.BytesIO()
     torch.save(replaced(saved, path, new), out)
     return out.getvalue()
 
 
-@pytest.mark.parametrize('use', [['TRAIN=False'], ['RESUME=True']], ids=['evaluate', 'resume'])
-@settings(max_examples=50)
+# RESUME trains 1,500 env steps past the checkpoint: an update, whose Adam step reads the moments
+@pytest.mark.parametrize('use', [['TRAIN=False'], ['RESUME=True', 'MAX_ENV_STEPS=3000']],
+                         ids=['evaluate', 'resume'])
+@settings(max_examples=60)
 @given(data=st.data())
 def test_any_broken_checkpoint_is_refused_in_one_line_or_used(base_checkpoint, use, data):
     folder = example_folder(data.draw(broken_checkpoints(read_bytes(base_checkpoint))))
