@@ -31,7 +31,8 @@ import torch.optim as optim
 from torch.distributions import Categorical, Independent, Normal
 
 # What a real run needs besides the article: plumbing/__init__.py says which module holds what.
-from plumbing import checkpoints, command_line, errors, files, preflight, progress, training_log
+from plumbing import (checkpoints, command_line, errors, files, policy_picture, preflight, progress,
+                      training_log)
 from plumbing import study as studies
 from plumbing.cpu import choose_device, onednn, torch_threads
 from plumbing.envs import (ActionRepeat, action_dim, gym_make, make_envs, observed, reward_threshold,
@@ -106,6 +107,7 @@ MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=
 RESUME = False                # True: continue training from the checkpoint at MODEL_PATH
 LOG_PATH = 'model/training_log.csv'  # a row per update (returns, entropy, baseline fit); None: none
 CURVE_PATH = 'model/learning_curve.png'  # the learning curve, drawn from the log; None: none
+PICTURE_PATH = 'model/policy.png'  # after training: the greedy action and V(s) over the states
 VIDEO_PATH = 'model/video.mp4'  # where SAVE_VIDEO writes the mp4 (a path ending in .gif: a GIF)
 PARAMS_PATH = 'params.pkl'    # tuned flags: written by FINETUNE, read by LOAD_PARAMS
 LOAD_PARAMS = False           # True: train with the tuned flags in PARAMS_PATH
@@ -945,6 +947,8 @@ def train_policy(config, device, summary):
     trainer.envs.close()
     if config['SAVE_MODEL']:
         print(f"Saved model to {config['MODEL_PATH']}")
+    if config['PICTURE_PATH'] is not None:     # what the car learned, over the states
+        print(policy_picture.draw_after_training(trainer, config, make_env, device))
     return trainer.average_policy.eval()
 
 

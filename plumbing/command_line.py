@@ -17,7 +17,7 @@ from plumbing.errors import UsageError
 # Flags whose default is None, with the type of the value they take otherwise
 OPTIONAL_FLAGS = {'RENDER_MODE': str, 'TRAIN_TIME_LIMIT': int, 'STOP_RETURN': float,
                   'UPDATE_STEPS': int, 'MAX_LAG': int, 'MAX_GRAD_NORM': float,
-                  'LR_HALF_LIFE': float, 'LOG_PATH': str, 'CURVE_PATH': str}
+                  'LR_HALF_LIFE': float, 'LOG_PATH': str, 'CURVE_PATH': str, 'PICTURE_PATH': str}
 RENDER_MODES = (None, 'human')
 POLICIES = ('mlp', 'lstm', 'cnn')
 DEVICES = ('auto', 'cpu', 'cuda', 'mps')

@@ -18,7 +18,8 @@ from plumbing.command_line import OPTIONAL_FLAGS
 from plumbing.errors import STOP_SIGNALS, UsageError
 
 # The flags that name a file (STORAGE too, where it is a journal file's path).
-PATH_FLAGS = ('MODEL_PATH', 'PARAMS_PATH', 'VIDEO_PATH', 'LOG_PATH', 'CURVE_PATH', 'STORAGE')
+PATH_FLAGS = ('MODEL_PATH', 'PARAMS_PATH', 'VIDEO_PATH', 'LOG_PATH', 'CURVE_PATH', 'PICTURE_PATH',
+              'STORAGE')
 
 
 # --- writing a file whole, or not at all -----------------------------------------------------

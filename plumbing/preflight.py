@@ -67,16 +67,18 @@ def written_flags(config):
     writes = {'MODEL_PATH': config['TRAIN'] and config['SAVE_MODEL'],
               'LOG_PATH': config['TRAIN'] and config['LOG_PATH'] is not None,
               'CURVE_PATH': config['TRAIN'] and config['CURVE_PATH'] is not None,
+              'PICTURE_PATH': config['TRAIN'] and config['PICTURE_PATH'] is not None
+              and config['POLICY'] != 'cnn',
               'VIDEO_PATH': config['SAVE_VIDEO'], 'PARAMS_PATH': config['FINETUNE'],
               'STORAGE': config['FINETUNE'] and config['STORAGE'].endswith('.log')}
     return [flag for flag, on in writes.items() if on]
 
 
 def training_files(config):
-    """{flag: path} of the files a training run writes as it goes, which no second run may
-    write at the same time: the checkpoint, the log and the curve."""
+    """{flag: path} of the files a training run writes, which no second run may write at the
+    same time: the checkpoint, the log, the curve and the picture."""
     return {flag: config[flag] for flag in written_flags(config)
-            if flag in ('MODEL_PATH', 'LOG_PATH', 'CURVE_PATH')}
+            if flag in ('MODEL_PATH', 'LOG_PATH', 'CURVE_PATH', 'PICTURE_PATH')}
 
 
 def has_display():

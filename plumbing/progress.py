@@ -158,20 +158,26 @@ def show_episodes(policy_network, env, n_episodes, first_seed, device='cpu'):
 
 
 @torch.inference_mode()
-def play_greedy(policy_network, env, seed, device='cpu', film=None):
+def play_greedy(policy_network, env, seed, device='cpu', film=None, episode=None):
     """One greedy episode of env from the start of seed; its return. film: a list that gets the
-    first frame (what follows, the env's ActionRepeat films)."""
+    first frame (what follows, the env's ActionRepeat films); episode: a dict that gets its
+    'observations' (s_0 .. s_T) and 'actions'."""
     observation, _ = env.reset(seed=seed)
     policy_network.start(1)
     if film is not None:
         film.append(env.render())
+    observations, actions = [observation], []
     done, total = False, 0.0
     while not done:
         state = torch.as_tensor(observation[None], dtype=torch.float32, device=device)
         action = policy_network.greedy(state).cpu().numpy()[0]
         observation, reward, terminated, truncated, _ = env.step(action)
+        observations.append(observation)
+        actions.append(action)
         total += reward
         done = terminated or truncated
+    if episode is not None:
+        episode.update(observations=observations, actions=actions)
     return total
 
 

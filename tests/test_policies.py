@@ -221,6 +221,10 @@ def test_a_cnn_run_end_to_end_and_its_checkpoint_evaluated_as_trained(tiny, tmp_
                        'SAVE_VIDEO=False'], tmp_path)
     assert result.returncode == 0, result.stderr
     assert 'Device: cpu (auto: no CUDA device here for the CNN)' in result.stdout
+    # no picture of the policy over (position, velocity): it sees frames, and says so
+    assert ("No picture at PICTURE_PATH=model/policy.png: a CNN's action and V(s) are functions of "
+            "frames") in result.stdout and not (tmp_path / 'model' / 'policy.png').exists()
+    assert 'model/policy.png' not in result.stdout.split('files written: ')[1]
     policy = main.load_policy(str(model))
     assert isinstance(policy, main.CNNPolicyNetwork)
     result = main_in_process(['TRAIN=False', f'MODEL_PATH={model}', f'VIDEO_PATH={tmp_path}/v.mp4',

@@ -749,3 +749,39 @@ def test_resume_goes_on_with_other_rates_and_says_so(tiny, tiny_model, tmp_path)
     resumed_run = torch.load(tiny_model, weights_only=True)
     assert [g['betas'] for g in resumed_run['optimizer']['param_groups']] == [(0.9, 0.999)]
     assert [g['betas'] for g in resumed_run['value_optimizer']['param_groups']] == [(0.9, 0.999)]
+
+
+def test_a_run_draws_the_policy_picture_and_its_grid_is_the_policys_greedy_actions(tiny, tmp_path, monkeypatch):
+    import matplotlib.axes
+    from plumbing import policy_picture
+    shown = []
+    imshow = matplotlib.axes.Axes.imshow
+    monkeypatch.setattr(matplotlib.axes.Axes, 'imshow', lambda self, data, *a, **k: (
+        shown.append(np.array(data)), imshow(self, data, *a, **k))[1])
+    result = main_in_process([*tiny, f'MODEL_PATH={tmp_path}/m.pth', 'SAVE_VIDEO=False',
+                              f'PICTURE_PATH={tmp_path}/policy.png'], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert f"Saved a picture of the greedy action and V(s) over the states, and a greedy episode to {tmp_path}/policy.png" in result.stdout
+    image = imageio.imread(tmp_path / 'policy.png')
+    assert image.shape[0] > 250 and image.shape[1] > 600 and image.std() > 10
+    # the left panel is the saved policy's greedy action in every state of the grid, the right
+    # one its baseline's V(s) * RETURN_SCALE there
+    policy = main.load_policy(str(tmp_path / 'm.pth'))
+    space = main.make_env('MountainCar-v0').observation_space
+    positions, velocities, states = policy_picture.state_grid(space)
+    greedy = main.greedy_actions(policy, states, 'cpu').reshape(len(velocities), len(positions))
+    actions, values = shown
+    assert np.array_equal(actions, greedy) and set(np.unique(actions)) <= {0, 1, 2}
+    assert actions[0, 0] == greedy[0, 0] and states[0].tolist() == [space.low[0], space.low[1]]
+    value = main.build_networks(main.parse_flags(tiny), main.make_env('MountainCar-v0'), 'cpu')[1]
+    value.load_state_dict(torch.load(tmp_path / 'm.pth', weights_only=True)['value_model'])
+    np.testing.assert_allclose(values, value(torch.from_numpy(states)).detach().numpy().reshape(
+        values.shape) * 100.0, rtol=1e-5)
+
+
+def test_the_picture_of_a_recurrent_policy_says_what_it_shows(tiny, tmp_path):
+    lstm = main_in_process([*tiny, 'POLICY=lstm', 'HIDE_VELOCITY=True', 'SAVE_VIDEO=False',
+                            f'MODEL_PATH={tmp_path}/m.pth', f'PICTURE_PATH={tmp_path}/lstm.png'], tmp_path)
+    assert lstm.returncode == 0, lstm.stderr
+    assert "V(s) over the states, and a greedy episode's actions" in lstm.stdout
+    assert imageio.imread(tmp_path / 'lstm.png').std() > 10
