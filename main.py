@@ -9,10 +9,9 @@ Run:   python main.py                      (train, evaluate, save model/model.pt
 A laptop CPU teaches the car to cross the mountain by the Gym criterion (a greedy mean return
 >= -110 on the standard 200-step env) in seconds, and stops at a confirmed -100 in under a
 minute. The file follows the article's sections, each a `# %%` cell (a notebook in VS Code,
-PyCharm, Spyder or jupytext). The algorithm is here, each departure from the article with its
-reason, and so is the run's loop with its schedule and stop rule; the env a default run steps is
-gymnasium's MountainCar-v0 on arrays (plumbing/envs.py, named in 4.5), and the package plumbing/
-holds the rest of a real run (the command line, files, logs, the study's store).
+PyCharm, Spyder or jupytext). The algorithm, its loop, schedule and stop rule are here, each
+departure from the article with its reason; the env a default run steps is gymnasium's equations
+on arrays (plumbing/envs.py, named in 4.5); plumbing/ holds the rest (flags, files, logs, study).
 """
 
 import contextlib
@@ -35,8 +34,7 @@ from plumbing import (checkpoints, command_line, errors, files, policy_picture, 
                       training_log)
 from plumbing import study as studies
 from plumbing.cpu import choose_device, onednn, torch_threads
-from plumbing.envs import (ActionRepeat, action_dim, gym_make, make_envs, observed, reward_threshold,
-                           wrapper)
+from plumbing.envs import ActionRepeat, action_dim, gym_make, make_envs, observed, reward_threshold, wrapper
 from plumbing.episodes import EpisodeRecorder, chunks, recent_steps
 from plumbing.training_run import TrainingRun
 
@@ -394,11 +392,10 @@ POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyN
 
 
 def compute_discounted_rewards(rewards, gamma, final_value=0.0):
-    """3.2.2: the return G_t = sum_{j=0}^{T-1-t} gamma^j r_{t+j} + gamma^(T-t) G_T for every step t
-    of an episode of T steps, in one backward pass (the article summed the series afresh at every
-    step, O(T^2): minutes for a long episode). gamma: GAMMA^ACTION_REPEAT, one held action's (the
-    rewards of the env steps inside a hold, summed into r_t, are not discounted among themselves);
-    final_value: G_T, 0 at the goal, V(s_T) * RETURN_SCALE at a cut (BOOTSTRAP_CUT)."""
+    """3.2.2: G_t = sum_{j=0}^{T-1-t} gamma^j r_{t+j} + gamma^(T-t) G_T for every step t of an
+    episode of T steps, in one backward pass (the article summed the series afresh at every step,
+    O(T^2)). gamma: GAMMA^ACTION_REPEAT, one held action's (the env steps' rewards summed into r_t
+    are not discounted among themselves); final_value: G_T, 0 at the goal, V(s_T) RETURN_SCALE at a cut."""
     returns = np.empty(len(rewards), dtype=np.float32)
     cumulative_reward = final_value
     for t in reversed(range(len(rewards))):
@@ -745,11 +742,10 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
 
 class Optimizer:
     """4.4: the article's Optuna wrapper (not a torch optimizer: REINFORCE builds its own Adam).
-    The article reused one network for every trial and kept its study in memory; here every
-    trial trains fresh networks, and the study lives in STORAGE, shared by any number of workers.
-    A trial's score is what a user waits for (the article's: the mean training reward): the env
-    steps until the averaged policy first scores -110 on fixed validation starts, the mean over
-    FINETUNE_SEEDS training seeds; it wins only where every seed goes on to STOP_RETURN."""
+    The article reused one network for every trial and kept its study in memory; here every trial
+    trains fresh networks, and the study lives in STORAGE, shared by any number of workers. A trial
+    scores (the article: the mean training reward) the env steps until the averaged policy first
+    scores -110 on fixed validation starts, mean of FINETUNE_SEEDS seeds, if all reach STOP_RETURN."""
 
     # (low, high): drawn on a log scale; a list: the values to try. Every default lies inside.
     SEARCH_SPACE = {
@@ -840,10 +836,9 @@ def load_params(path, config):
 
 def make_env(env_id, frames=False, action_repeat=1, **kwargs):
     """One env (the article: gym.make('MountainCar-v0', render_mode=RENDER_MODE)), each action held
-    for action_repeat env steps (ADDED: ACTION_REPEAT; ActionRepeat, plumbing/envs.py, sums the
-    held steps' rewards into r_t and counts the time limit in env steps; the article acted every
-    env step). frames=True: it observes its own rendered frames (POLICY='cnn'); a Gaussian's
-    actions are clipped to the action space (plumbing/envs.py). kwargs: gym.make's."""
+    for action_repeat env steps (ADDED, ACTION_REPEAT: ActionRepeat sums their rewards into r_t; the
+    article acted every env step). frames=True: it observes its own rendered frames (POLICY='cnn');
+    a Gaussian's actions are clipped to the action space (plumbing/envs.py). kwargs: gym.make's."""
     return observed(ActionRepeat(gym_make(env_id, frames, **kwargs), action_repeat), frames)
 
 
@@ -854,7 +849,7 @@ def make_training_envs(config):
     VECTOR_ENV=True steps MountainCarVector (plumbing/envs.py): gymnasium's own equations for each
     car, v <- clip(v + (a-1) force - cos(3p) gravity), p <- clip(p + v) (car_step_one), held for
     ACTION_REPEAT steps as ActionRepeat holds an action: gymnasium's numbers to the bit, without its
-    wrappers' Python calls in every step (tests/test_envs.py, benchmarks/README.md: throughput)."""
+    wrappers' Python calls (tests/test_envs.py; benchmarks/README.md: throughput)."""
     limit = config['TRAIN_TIME_LIMIT']
     return make_envs(config['NUM_ENVS'], make_env, config['ENV_ID'], frames=config['POLICY'] == 'cnn',
                      action_repeat=config['ACTION_REPEAT'], vector=config['VECTOR_ENV'],
