@@ -1,7 +1,7 @@
 """When does the policy first reach -110 held out, not by a lucky evaluation?
 
     python benchmarks/first_threshold.py [SEEDS=0,1,2,3,4] [--every 10000] [--episodes 1000]
-                                         [--starts 3000000] [NAME=value ...]
+                                         [--starts 3000000] [--record NAME] [NAME=value ...]
 
 time_to_solve.py counts the env steps to the run's first periodic evaluation at -110: 100
 episodes, every 50,000 env steps. That figure comes in steps of 50,000, and it is the first of
@@ -26,11 +26,13 @@ import argparse
 import contextlib
 import io
 import os
+import statistics
 import sys
 import tempfile
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 import main  # noqa: E402
+import record  # noqa: E402
 from time_to_solve import HELDOUT_SEED, describe, int_list_arg  # noqa: E402
 
 
@@ -80,13 +82,14 @@ def main_benchmark(argv):
     parser.add_argument('--every', type=int, default=10_000)
     parser.add_argument('--episodes', type=int, default=1000)
     parser.add_argument('--starts', type=int, default=HELDOUT_SEED, help="the first start's seed")
+    parser.add_argument('--record', metavar='NAME', help='write the table to benchmarks/results/NAME.json')
     args, extra = parser.parse_known_args(rest)
     threshold = main.reward_threshold(main.parse_flags(extra)['ENV_ID'])
     print(f"seed | env steps to the first held-out mean >= {threshold:g} ({args.episodes} starts "
           f"from seed {args.starts:,}, "
           f"checked every {args.every:,}) | held-out mean there +- standard error | "
           f"the run's own evaluation there | the run's first evaluation >= {threshold:g}, if sooner")
-    firsts = []
+    firsts, cells = [], []
     for seed in seeds:
         scores = first_crossing(seed, args.every, args.episodes, extra, args.starts)
         last = scores[-1]
@@ -94,13 +97,20 @@ def main_benchmark(argv):
         lucky = next(s['env_steps'] for s in scores if s['validation'] >= threshold or s is last)
         lucky = f"{lucky:,}" if lucky < last['env_steps'] else '-'
         firsts.append(last['env_steps'] if reached else None)
-        if not reached:
-            print(f"{seed} | never | - | - | {lucky}")
-            continue
-        print(f"{seed} | {last['env_steps']:,} | {last['heldout']:.2f} +- "
-              f"{last['standard_error']:.2f} | {last['validation']:.1f} | {lucky}")
+        cells.append([str(seed), f"{last['env_steps']:,}", f"{last['heldout']:.2f} +- "
+                      f"{last['standard_error']:.2f}", f"{last['validation']:.1f}", lucky]
+                     if reached else [str(seed), 'never', '-', '-', lucky])
+        print(' | '.join(cells[-1]))
     print(f"env steps to the first held-out {threshold:g}: {describe(firsts, lambda v: f'{v:,.0f}')}; "
           f"reached on {sum(f is not None for f in firsts)} of {len(seeds)} seeds")
+    if args.record:
+        crossed = [f for f in firsts if f is not None]
+        cells.append(['median', f"{statistics.median(crossed):,.0f}" if crossed else 'never', '', '', ''])
+        columns = ['seed', f'env steps to the first held-out mean >= {threshold:g}',
+                   'held-out mean there (+- standard error)', "the run's own evaluation there",
+                   f"the run's first evaluation >= {threshold:g}, if sooner"]
+        record.save(args.record, ' '.join(['python benchmarks/first_threshold.py', *argv]), columns, cells)
+        print(f"recorded in benchmarks/results/{args.record}.json")
 
 
 if __name__ == '__main__':

@@ -1,6 +1,7 @@
 """Time to solve: the default run for SEED=0..4, and its model on 1,000 held-out starts.
 
-    python benchmarks/time_to_solve.py [SEEDS=0,1,2,3,4] [--heldout 1000] [--raw-steps 200000] [NAME=value ...]
+    python benchmarks/time_to_solve.py [SEEDS=0,1,2,3,4] [--heldout 1000] [--raw-steps 200000]
+                                       [--record NAME] [NAME=value ...]
 
 For each seed it runs main.py's default configuration (no video; its model, log and curve
 under /tmp) and reports the env steps and wall time until a periodic evaluation first met the
@@ -20,6 +21,7 @@ import tempfile
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 import main  # noqa: E402
+import record  # noqa: E402
 from throughput import worker_raw  # noqa: E402
 
 HELDOUT_SEED = 3_000_000   # neither training (SEED * 1000 + i) nor VALIDATION_SEED / TEST_SEED
@@ -63,12 +65,29 @@ def int_list_arg(argv, name, default):
 
 
 def measure_options(argv):
-    """--heldout N (the held-out starts, 1,000) and --raw-steps N (each timing of the raw env,
-    200,000), and the rest of argv."""
+    """--heldout N (the held-out starts, 1,000), --raw-steps N (each timing of the raw env,
+    200,000) and --record NAME (write the table to benchmarks/results/NAME.json), and the rest of
+    argv."""
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument('--heldout', type=int, default=HELDOUT_EPISODES)
     parser.add_argument('--raw-steps', type=int, default=RAW_STEPS)
+    parser.add_argument('--record', metavar='NAME')
     return parser.parse_known_args(argv)
+
+
+def table_rows(rows):
+    """The table of the record: a row per seed, and their medians."""
+    def median(key):
+        values = [r[key] for r in rows if r[key] is not None]
+        return statistics.median(values) if values else None
+    cells = [[str(r['seed']), f"{r['first_steps']:,}" if r['first_steps'] else 'never',
+              f"{r['first_seconds']:.1f}" if r['first_seconds'] else '-', f"{r['steps']:,}",
+              f"{r['seconds']:.1f}", f"{r['heldout_mean']:.2f}", f"{r['heldout_success']:.1%}"]
+             for r in rows]
+    first, first_seconds = median('first_steps'), median('first_seconds')
+    cells.append(['median', f"{first:,.0f}" if first else 'never', f"{first_seconds:.0f}" if first_seconds else '-',
+                  f"{median('steps'):,.0f}", f"{median('seconds'):.0f}", f"{median('heldout_mean'):.2f}", ''])
+    return cells
 
 
 def raw_steps_per_second(steps=RAW_STEPS):
@@ -86,13 +105,13 @@ def main_benchmark(argv):
     raw_rates.append(raw_steps_per_second(options.raw_steps))
     raw = statistics.median(raw_rates)
     mark = f"{main.reward_threshold(main.parse_flags(extra)['ENV_ID']):g}"   # -110, or 90 (continuous)
+    columns = ['seed', f'env steps to first eval >= {mark}', 'seconds', 'env steps at stop', 'seconds',
+               'held-out mean', 'held-out success']
     print(f"\nseed | steps to first eval >= {mark} | seconds | steps at stop | seconds | "
           f"held-out mean ({options.heldout}) | success")
-    for r in rows:
-        first_steps = f"{r['first_steps']:,}" if r['first_steps'] else 'never'
-        first_seconds = f"{r['first_seconds']:.1f}" if r['first_seconds'] else '-'
-        print(f"{r['seed']} | {first_steps} | {first_seconds} | {r['steps']:,} | {r['seconds']:.1f} | "
-              f"{r['heldout_mean']:.2f} | {r['heldout_success']:.1%}")
+    cells = table_rows(rows)
+    for row in cells[:-1]:
+        print(' | '.join(row))
     print(f"steps to first {mark}: {describe([r['first_steps'] for r in rows], lambda v: f'{v / 1e6:.2f}M')}")
     print(f"seconds to first {mark}: {describe([r['first_seconds'] for r in rows], lambda v: f'{v:.0f} s')}")
     print(f"seconds of training: {describe([r['seconds'] for r in rows], lambda v: f'{v:.0f} s')}")
@@ -104,6 +123,10 @@ def main_benchmark(argv):
           f"{options.raw_steps:,} steps)")
     cost = statistics.median(r['seconds'] for r in rows) * raw
     print(f"median seconds of training x raw steps/s = {cost / 1e6:.1f}M raw env steps")
+    if options.record:
+        command = ' '.join(['python benchmarks/time_to_solve.py', *argv])
+        record.save(options.record, command, columns, cells, raw_rate=raw)
+        print(f"recorded in benchmarks/results/{options.record}.json")
 
 
 if __name__ == '__main__':

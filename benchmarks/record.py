@@ -1,0 +1,48 @@
+"""The record: each benchmark result as data, one file per result in benchmarks/results/NAME.json,
+from which benchmarks/report.py renders every table of README.md and benchmarks/README.md.
+
+A record holds the command that measured it, the commit it measured (with '+changes' where the
+working tree differed), the date, the machine, the raw env's rate in the same run where seconds
+are among the figures, and the table: its columns and rows, each cell as the document shows it.
+"""
+import datetime
+import json
+import os
+import platform
+import subprocess
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, 'benchmarks', 'results')
+
+
+def commit():
+    """The commit the working tree is at, '+changes' where it differs from it; None outside git."""
+    def git(*args):
+        return subprocess.run(['git', *args], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    head = git('rev-parse', '--short', 'HEAD')
+    if not head:
+        return None
+    return head + ('+changes' if git('status', '--porcelain', '--untracked-files=no') else '')
+
+
+def machine():
+    return f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or platform.system()}"
+
+
+def save(name, command, columns, rows, raw_rate=None):
+    """Writes the record NAME: the table (columns, rows of cells as text) that command measured
+    now, on this machine; raw_rate: the raw env's steps a second in the same run, if measured."""
+    record = {'name': name, 'command': command, 'commit': commit(),
+              'date': datetime.date.today().isoformat(), 'machine': machine(),
+              'raw_env_steps_per_second': raw_rate, 'columns': list(columns),
+              'rows': [[str(cell) for cell in row] for row in rows]}
+    os.makedirs(RESULTS, exist_ok=True)
+    with open(os.path.join(RESULTS, f'{name}.json'), 'w', encoding='utf-8') as f:
+        json.dump(record, f, indent=1, ensure_ascii=False)
+        f.write('\n')
+    return record
+
+
+def load(name):
+    with open(os.path.join(RESULTS, f'{name}.json'), encoding='utf-8') as f:
+        return json.load(f)
