@@ -16,17 +16,24 @@ RESULTS = os.path.join(ROOT, 'benchmarks', 'results')
 
 
 def commit():
-    """The commit the working tree is at, '+changes' where it differs from it; None outside git."""
+    """The commit the working tree is at, '+changes' where its code differs from it (the records
+    and the documents aside: they do not change what is measured); None outside git."""
     def git(*args):
         return subprocess.run(['git', *args], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     head = git('rev-parse', '--short', 'HEAD')
     if not head:
         return None
-    return head + ('+changes' if git('status', '--porcelain', '--untracked-files=no') else '')
+    changed = git('status', '--porcelain', '--untracked-files=no', '--', '.', ':!*.md', ':!benchmarks/results')
+    return head + ('+changes' if changed else '')
 
 
 def machine():
-    return f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or platform.system()}"
+    """The machine in a few words: its architecture, cores and CPU."""
+    cpu = platform.processor()
+    if os.path.exists('/proc/cpuinfo'):
+        with open('/proc/cpuinfo') as f:
+            cpu = next((line.split(':', 1)[1].strip() for line in f if line.startswith('model name')), cpu)
+    return f"{platform.machine()}, {os.cpu_count()} cores, {cpu or platform.system()}"
 
 
 def save(name, command, columns, rows, raw_rate=None):

@@ -10,8 +10,9 @@ In a document, a table is the record's between two markers, and a quoted figure 
     ...                                (rendered: edit the record, or rerun its command)
     <!-- /record -->
     <!-- cell NAME ROW COLUMN -->450,158<!-- /cell -->
-                                       the cell of record NAME in the row whose first cell is ROW
-                                       (a word; '_' for a space) and the COLUMN-th column (from 1)
+                                       the cell of record NAME in the COLUMN-th column (from 1) of
+                                       the row whose first cell is ROW (a/b: first two cells), or
+                                       with ROW=N:text whose N-th cell is text ('_': a space)
 """
 import argparse
 import os
@@ -37,11 +38,18 @@ def table(record):
 
 
 def cell(name, row, column):
+    """The cell of record name in the given column of the row that ROW names: 'text', the row
+    whose first cell is text; 'a/b', whose first two cells are a and b; or 'N:text', whose N-th
+    cell is text ('_' stands for a space)."""
     record = load(name)
-    label = row.replace('_', ' ')
-    matches = [r for r in record['rows'] if r[0] == label]
+    if ':' in row and row.split(':')[0].isdigit():
+        k, label = row.split(':', 1)
+        matches = [r for r in record['rows'] if r[int(k) - 1] == label.replace('_', ' ')]
+    else:
+        labels = row.replace('_', ' ').split('/')
+        matches = [r for r in record['rows'] if r[:len(labels)] == labels]
     if len(matches) != 1:
-        raise SystemExit(f"report.py: record {name} has {len(matches)} rows '{label}'")
+        raise SystemExit(f"report.py: record {name} has {len(matches)} rows '{row}'")
     return matches[0][int(column) - 1]
 
 
