@@ -15,16 +15,21 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, 'benchmarks', 'results')
 
 
+# What a measurement runs: a change to anything else (the documents, the record, report.py) does
+# not change what it measures
+MEASURED = ('main.py', 'plumbing', 'requirements.txt', 'benchmarks/*.py', ':!benchmarks/report.py',
+            ':!benchmarks/record.py')
+
+
 def commit():
-    """The commit the working tree is at, '+changes' where its code differs from it (the records
-    and the documents aside: they do not change what is measured); None outside git."""
+    """The commit the working tree is at, '+changes' where the code it measures (MEASURED)
+    differs from it; None outside git."""
     def git(*args):
         return subprocess.run(['git', *args], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     head = git('rev-parse', '--short', 'HEAD')
     if not head:
         return None
-    changed = git('status', '--porcelain', '--untracked-files=no', '--', '.', ':!*.md', ':!benchmarks/results')
-    return head + ('+changes' if changed else '')
+    return head + ('+changes' if git('status', '--porcelain', '--untracked-files=no', '--', *MEASURED) else '')
 
 
 def machine():

@@ -12,7 +12,7 @@ In a document, a table is the record's between two markers, and a quoted figure 
     <!-- cell NAME ROW COLUMN -->450,158<!-- /cell -->
                                        the cell of record NAME in the COLUMN-th column (from 1) of
                                        the row whose first cell is ROW (a/b: first two cells), or
-                                       with ROW=N:text whose N-th cell is text ('_': a space)
+                                       with ROW=N:text whose N-th cell is text ('~': a space)
 """
 import argparse
 import os
@@ -40,13 +40,13 @@ def table(record):
 def cell(name, row, column):
     """The cell of record name in the given column of the row that ROW names: 'text', the row
     whose first cell is text; 'a/b', whose first two cells are a and b; or 'N:text', whose N-th
-    cell is text ('_' stands for a space)."""
+    cell is text ('~' stands for a space)."""
     record = load(name)
     if ':' in row and row.split(':')[0].isdigit():
         k, label = row.split(':', 1)
-        matches = [r for r in record['rows'] if r[int(k) - 1] == label.replace('_', ' ')]
+        matches = [r for r in record['rows'] if r[int(k) - 1] == label.replace('~', ' ')]
     else:
-        labels = row.replace('_', ' ').split('/')
+        labels = row.replace('~', ' ').split('/')
         matches = [r for r in record['rows'] if r[:len(labels)] == labels]
     if len(matches) != 1:
         raise SystemExit(f"report.py: record {name} has {len(matches)} rows '{row}'")
