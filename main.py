@@ -105,7 +105,7 @@ MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=
 RESUME = False                # True: continue training from the checkpoint at MODEL_PATH
 LOG_PATH = 'model/training_log.csv'  # a row per update (returns, entropy, baseline fit); None: none
 CURVE_PATH = 'model/learning_curve.png'  # the learning curve, drawn from the log; None: none
-PICTURE_PATH = 'model/policy.png'  # after training: the greedy action and V(s) over the states
+PICTURE_PATH = 'model/policy.png'  # after training: greedy action and V(s) over the states; None: none
 VIDEO_PATH = 'model/video.mp4'  # where SAVE_VIDEO writes the mp4 (a path ending in .gif: a GIF)
 PARAMS_PATH = 'params.pkl'    # tuned flags: written by FINETUNE, read by LOAD_PARAMS
 LOAD_PARAMS = False           # True: train with the tuned flags in PARAMS_PATH

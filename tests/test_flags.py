@@ -96,8 +96,8 @@ def test_unavailable_device_is_refused():
     assert main.choose_device('auto')[0].type == 'cpu'
 
 
-def test_readme_flag_table_matches_the_flags():
-    with open(os.path.join(ROOT, 'README.md')) as f:
+def test_the_records_flag_table_matches_the_flags():
+    with open(os.path.join(ROOT, 'benchmarks', 'README.md')) as f:
         rows = re.findall(r'^\| `([A-Z][A-Z0-9_]*)` \| `(.*?)` \| (.*) \|$', f.read(), re.MULTILINE)
     comments = flag_comments(os.path.join(ROOT, 'main.py'), main.FLAGS)
     assert [name for name, _, _ in rows] == list(comments)

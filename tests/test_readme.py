@@ -1,56 +1,76 @@
-"""The README's figures that appear in more than one place are the same figure: the headline, the
-printout of the pictured run, the Results table, and the learning curve's ceiling."""
+"""README.md is the lesson, and its figures and the record's tables are rendered from the record
+(benchmarks/results/*.json, benchmarks/report.py): no figure is typed by hand in two places."""
 import os
 import re
+import shutil
+import subprocess
+import sys
+
+import pytest
 
 from conftest import ROOT
-from plumbing.training_log import BEST_GREEDY_RETURN
+
+sys.path.insert(0, os.path.join(ROOT, 'benchmarks'))
+import report  # noqa: E402
 
 with open(os.path.join(ROOT, 'README.md'), encoding='utf-8') as f:
     README = f.read()
 
 
-def one(pattern, text=README):
-    """The one match of pattern's group in text (a figure quoted in one place)."""
-    found = re.findall(pattern, text, flags=re.S)
-    assert len(found) == 1, (pattern, found)
-    return found[0]
+def test_the_readme_is_a_lesson_its_first_screen_short_and_the_update_early():
+    lines = README.splitlines()
+    assert len(lines) <= 300
+    first_screen = re.sub(r'`[^`]*`|\(.*?\)|\[.*?\]', '', '\n'.join(lines[:20]))   # commands, links
+    assert len(re.findall(r'\d[\d,.]*', first_screen)) <= 5, first_screen
+    update = next(i for i, line in enumerate(lines) if line.startswith('    loss = -mean_t'))
+    assert update < 120
 
 
-def results_row(title):
-    [row] = [line for line in README.splitlines() if line.startswith(f"| {title} |")]
-    return row
+def test_the_documents_are_what_the_record_renders():
+    result = subprocess.run([sys.executable, os.path.join(ROOT, 'benchmarks', 'report.py'), '--check'],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
 
 
-def number(text):
-    return float(text.replace(',', ''))
+def documents_copy(tmp_path):
+    for name in report.DOCUMENTS:
+        os.makedirs(tmp_path / os.path.dirname(name), exist_ok=True)
+        shutil.copy(os.path.join(ROOT, name), tmp_path / name)
 
 
-def test_the_headline_agrees_with_the_results_table():
-    headline = README.split('## Contents')[0]
-    five_seeds = results_row('**the default run, SEED=0..4**')
-    median = number(one(r"held out (-[\d.]+) \(", five_seeds))
-    assert one(r"median\s+of (-[\d.]+) on 1,000 starts", headline) == f"{median:.1f}"
-    pictured = one(r"the car pictured below, SEED=0: (-[\d.]+)\)", headline)
-    assert pictured == one(r"\| (-[\d.]+) \|$", results_row('its policy, held out'))
-    best = one(r"can do there is (-[\d.]+)\.", headline)
-    optimum = number(one(r"\| (-[\d.]+) held out;", results_row(
-        'the best there is, holding each action for 8 env steps')))
-    assert best == f"{optimum:.1f}"
-    # the learning curve's ceiling is the same best
-    assert BEST_GREEDY_RETURN[('MountainCar-v0', 8)] == round(optimum, 1)
+def figures(text):
+    """(offset, figure) of every figure in the rendered tables and quoted cells of text."""
+    found = []
+    for block in report.TABLE.finditer(text):
+        for row in re.finditer(r'^\|.*\|$', block[3], flags=re.M):
+            for number in re.finditer(r'-?\d[\d,.]*', row[0]):
+                found.append((block.start(3) + row.start() + number.start(), number[0]))
+    for quoted in report.CELL.finditer(text):
+        found.append((quoted.start(5), quoted[5]))
+    return found
 
 
-def test_the_printout_agrees_with_the_results_table():
-    printout = README.split('## What you will see')[1].split('```')[1]
-    row = results_row('one default run, SEED=0: the printout and pictures above')
-    first = re.search(r"first evaluation at or above the env's threshold \(-110\) after ([\d,]+) "
-                      r"steps, ([\d.]+) s", printout)
-    assert f"after {first[1]} env steps ({first[2]} s)" in row
-    trained = re.search(r"  ([\d,]+) env steps in (\d+) s of training", printout)
-    assert f"stopped at {trained[1]} env steps (the printout's {trained[2]} s of training)" in row
-    stop = re.search(r"Stopping: evaluation [-\d.]+ reached STOP_RETURN \(-100\); on 1000 fresh "
-                     r"seeds (-[\d.]+)", printout)
-    assert f"confirmed {stop[1]} on 1,000 episodes" in row
-    test = re.search(r"Evaluation: greedy mean return (-[\d.]+) ", printout)
-    assert f"test {test[1]} on 100 episodes" in row
+@pytest.mark.parametrize('name', report.DOCUMENTS)
+def test_a_figure_edited_by_hand_is_found_and_named(tmp_path, name):
+    documents_copy(tmp_path)
+    text = (tmp_path / name).read_text(encoding='utf-8')
+    found = figures(text)
+    assert len(found) > (20 if name == 'README.md' else 300)
+    for offset, figure in found[::max(1, len(found) // 12)]:       # a dozen, spread over the text
+        edited = text[:offset] + ('7' if figure[0] != '7' else '8') + text[offset + 1:]
+        (tmp_path / name).write_text(edited, encoding='utf-8')
+        result = subprocess.run([sys.executable, os.path.join(ROOT, 'benchmarks', 'report.py'), '--check',
+                                 '--root', str(tmp_path)], capture_output=True, text=True)
+        line = edited[:offset].count('\n') + 1
+        assert result.returncode == 1 and f"{name}:{line}: differs from what the record renders" in result.stderr
+        (tmp_path / name).write_text(text, encoding='utf-8')
+
+
+def test_every_figure_of_the_results_table_is_quoted_from_the_record():
+    results = README.split('## Results')[1].split('## Using it')[0]
+    rows = [line for line in results.splitlines() if line.startswith('| ') and not line.startswith('| what')]
+    assert len(rows) <= 10
+    for row in rows:
+        figure_column = row.split(' | ')[-1]
+        assert re.sub(r'<!-- cell .*? -->.*?<!-- /cell -->', '', figure_column).count('0') == 0 or \
+            re.fullmatch(r'[^\d]*', re.sub(r'<!-- cell .*? -->.*?<!-- /cell -->|SEED=\d\.\.\d|\d+ s', '', figure_column)), row
