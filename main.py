@@ -478,14 +478,11 @@ class REINFORCE:
     def __init__(self, envs, policy_network, value_network, config, device):
         self.envs, self.config, self.device = envs, config, device
         self.policy_network, self.value_network = policy_network, value_network
-        # The policy that evaluations score and the checkpoint saves: a running (Polyak) average
-        # of the trained weights, which each noisy update moves less than it moves them.
+        # What evaluations score and the checkpoint saves: a running (Polyak) average of the weights
         self.average_policy = copy.deepcopy(policy_network)
-        # GAMMA discounts one env step; a step of the agent holds ACTION_REPEAT of them, so its
-        # discount is gamma^k: the returns look as far ahead in env steps whatever k is.
+        # gamma^k, k = ACTION_REPEAT: the returns look as far ahead in env steps whatever k is
         self.gamma = config['GAMMA'] ** config['ACTION_REPEAT']
-        # Each trainer builds its own Adam (the article passed one in, so Optuna's trials shared
-        # its moments). foreach=True: one call per step for all weights (same numbers, sooner).
+        # Each trainer its own Adams (the article's trials shared one); foreach: one call, same numbers
         betas = (config['ADAM_BETA1'], 0.999)
         self.optimizer = optim.Adam(policy_network.parameters(), lr=config['LEARNING_RATE'],
                                     betas=betas, foreach=True)
@@ -501,9 +498,8 @@ class REINFORCE:
     def train(self, max_episodes, max_env_steps, max_seconds, save_model=True, quiet=False,
               on_evaluation=None, log=None):
         """Collect, update, evaluate, stop: until STOP_RETURN is confirmed or a budget is spent;
-        returns the evaluations (the article: the mean training reward, which its 4.4 scored). Not
-        a print per episode, a save every 5 and gc.collect(): a line and a checkpoint with each
-        evaluation (TrainingRun, plumbing/training_run.py: lines, log, checkpoints, Ctrl-C)."""
+        returns the evaluations (the article: the mean training reward). A line, a log row and a
+        checkpoint with each evaluation (TrainingRun: lines, log, checkpoints, Ctrl-C)."""
         config, interval = self.config, self.config['EVAL_INTERVAL']
         # at multiples of EVAL_INTERVAL env steps: runs of any batch size evaluate at the same points
         next_evaluation = (self.env_steps // interval + 1) * interval
@@ -517,16 +513,14 @@ class REINFORCE:
                 # ... update it on them (none, once the step budget ran out mid-batch) ...
                 with torch_threads(config['THREADS']):
                     stats = self.update_policy(episodes) if episodes else None
-                seconds = run.seconds()       # of training so far
-                spent = (self.episode >= max_episodes or self.env_steps >= max_env_steps
-                         or seconds >= max_seconds)
+                spent = (run.seconds() >= max_seconds or self.episode >= max_episodes   # a budget
+                         or self.env_steps >= max_env_steps)
                 # ... evaluate it at the first update past each EVAL_INTERVAL, and at the end ...
                 result = confirmation = None
                 if self.env_steps >= next_evaluation or spent:
                     next_evaluation = (self.env_steps // interval + 1) * interval
                     result = self.validate(pass_mark=run.pass_mark)
-                    # ... and stop once one reaches STOP_RETURN and fresh seeds confirm it.
-                    confirmation = self.confirm(result)
+                    confirmation = self.confirm(result)    # ... and stop once fresh seeds confirm it
                 solved = confirmation is not None and confirmation['mean'] >= config['STOP_RETURN']
                 run.after_update(episodes, stats, result, confirmation, solved, spent)
                 if solved or spent:
@@ -552,9 +546,8 @@ class REINFORCE:
 
     def collect_episodes(self, n_episodes, max_steps=None, max_env_steps=float('inf')):
         """Steps all envs in lockstep until n_episodes have finished (or fewer holding max_steps env
-        steps) and returns them. Each env starts anew as soon as its episode ends; episodes still
-        running go on into the next batch (sampled partly by an older policy: the lag). Where the
-        max_env_steps budget runs out first: none, and the batch waits in self.pending."""
+        steps) and returns them; each env starts anew as its episode ends, and episodes still
+        running go on into the next batch (the lag). Budget spent first: none (see self.pending)."""
         if self.observations is None:
             self.start_envs()
         finished = self.pending
@@ -602,8 +595,7 @@ class REINFORCE:
     def update_policy(self, episodes):
         """One gradient step of the policy (and of the baseline) on a batch of episodes."""
         config = self.config
-        # REINFORCE: the batch laid end to end, and G_t for every step (3.2). ADDED: where the
-        # training time limit cut an episode, G_T = V(s_T) (BOOTSTRAP_CUT).
+        # REINFORCE: the batch laid end to end, and G_t for every step (3.2). ADDED: G_T = V(s_T) at a cut
         observations = torch.from_numpy(np.concatenate([e.observations for e in episodes]))
         actions = torch.from_numpy(np.concatenate([e.actions for e in episodes]))
         ends = final_values(episodes, self.value_network, config, self.device)      # G_T
@@ -616,16 +608,15 @@ class REINFORCE:
         baseline, value_loss = self.fit_baseline(observations, returns, lengths)
         advantages = compute_advantages(returns, baseline, config['NORMALIZE_ADVANTAGES'])
         if config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
-            # ADDED: every episode was cut before the goal, so the returns differ only by noise,
-            # which standardising would blow up into full-size steps that push pi anywhere. A_t = 0:
-            # pi's step follows the entropy bonus alone, back toward uniform, whose random walk
-            # reaches the goal (V and the average still update on the batch).
+            # ADDED: every episode was cut before the goal: the returns differ only by noise, which
+            # standardising would blow up. A_t = 0: pi's step follows the entropy bonus alone, back
+            # toward uniform, whose random walk reaches the goal (V and the average still update).
             advantages = torch.zeros_like(advantages)
         if config['MAX_LAG'] is not None:     # ADDED: learn only from recent steps (MAX_LAG)
             advantages = advantages * recent_steps(episodes, self.updates, config['MAX_LAG']).to(self.device)
         # REINFORCE: the loss -mean_t log pi(a_t|s_t) A_t and its gradient. ADDED: the entropy
-        # bonus, and chunks of steps (the article kept every step's graph alive until the end):
-        # memory no longer grows with episode length, and the gradients add up to the batch's.
+        # bonus; chunks of steps whose gradients add up to the batch's (the article kept every
+        # step's graph alive until the end: memory grew with episode length).
         entropy, loss = 0.0, 0.0
         for chunk, chunk_lengths, weight in chunks(lengths, self.device):
             policy_loss, chunk_entropy = reinforce_loss(self.policy_network, observations[chunk],
@@ -643,18 +634,15 @@ class REINFORCE:
         if config['MAX_GRAD_NORM'] is not None:   # ADDED: a step no longer than MAX_GRAD_NORM
             nn.utils.clip_grad_norm_(self.policy_network.parameters(), config['MAX_GRAD_NORM'])
         self.optimizer.step()
-        # ADDED: the average policy follows the trained one
-        average_into(self.average_policy, self.policy_network, config['POLICY_AVERAGE'])
-        # The lag: how many updates older than this one the policy was that began each episode.
-        lag = np.mean([self.updates - e.sampled_by[0] for e in episodes])
+        average_into(self.average_policy, self.policy_network, config['POLICY_AVERAGE'])   # ADDED
+        lag = np.mean([self.updates - e.sampled_by[0] for e in episodes])   # updates since each began
         self.updates += 1
         return {'entropy': entropy, 'lag': lag, 'value_loss': value_loss,
                 'explained_variance': training_log.explained_variance(returns, baseline, config['BASELINE'])}
 
     def fit_baseline(self, observations, returns, lengths):
-        """b(s_t) = V(s_t) * RETURN_SCALE for every step (zero without a baseline), from V before
-        this batch; then VALUE_UPDATES Adam steps of V on the least-squares loss of the batch,
-        mean_t (V(s_t) - G_t / RETURN_SCALE)^2. Returns b and the loss before the first step."""
+        """b(s_t) = V(s_t) * RETURN_SCALE (zero without a baseline) from V before this batch; then
+        VALUE_UPDATES Adam steps on mean_t (V(s_t) - G_t / RETURN_SCALE)^2. Returns b, the loss."""
         baseline, losses = torch.zeros_like(returns), []
         for _ in range(self.config['VALUE_UPDATES'] if self.config['BASELINE'] else 0):
             self.value_optimizer.zero_grad()
@@ -675,8 +663,7 @@ class REINFORCE:
         checkpoints.save(self, path, network_args=policy_args(self.config, self.envs)[1])
 
     def load_checkpoint(self, path):
-        """RESUME=True: the run saved at path, to go on exactly where it stopped (the article's
-        __init__ loaded MODEL_PATH whenever it existed); returns the flags not as it was trained."""
+        """RESUME=True: the run saved at path, to go on exactly; the flags not as it was trained."""
         return checkpoints.load(self, path, Episode)
 
 

@@ -65,7 +65,8 @@ def first_crossing(seed, every, episodes, extra, first_start=HELDOUT_SEED):
     """The held-out scores of one seed's run, up to its first at the threshold."""
     folder = tempfile.mkdtemp(prefix=f'first_threshold_{seed}_')
     config = main.parse_flags([f'SEED={seed}', 'SAVE_VIDEO=False', f'MODEL_PATH={folder}/model.pth',
-                               'LOG_PATH=None', 'CURVE_PATH=None', *extra, f'EVAL_INTERVAL={every}'])
+                               'LOG_PATH=None', 'CURVE_PATH=None', 'PICTURE_PATH=None', *extra,
+                               f'EVAL_INTERVAL={every}'])
     scores, trainer = [], main.REINFORCE
     main.REINFORCE = held_out_trainer(episodes, scores, first_start)   # build_trainer makes this one
     try:

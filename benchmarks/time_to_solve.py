@@ -34,7 +34,8 @@ def solve_one(seed, extra, heldout_episodes=HELDOUT_EPISODES):
     # every file of the run in its own folder: a user's model, log and curve stay as they are
     config = main.parse_flags([f'SEED={seed}', 'SAVE_VIDEO=False', f'MODEL_PATH={folder}/model.pth',
                                f'LOG_PATH={folder}/training_log.csv',
-                               f'CURVE_PATH={folder}/learning_curve.png', *extra])
+                               f'CURVE_PATH={folder}/learning_curve.png',
+                               f'PICTURE_PATH={folder}/policy.png', *extra])
     summary = main.run(config)
     threshold = main.reward_threshold(config['ENV_ID'])
     first = next((r for r in summary['history'] if r['mean'] >= threshold), None)

@@ -71,6 +71,6 @@ def test_every_figure_of_the_results_table_is_quoted_from_the_record():
     rows = [line for line in results.splitlines() if line.startswith('| ') and not line.startswith('| what')]
     assert len(rows) <= 10
     for row in rows:
-        figure_column = row.split(' | ')[-1]
-        assert re.sub(r'<!-- cell .*? -->.*?<!-- /cell -->', '', figure_column).count('0') == 0 or \
-            re.fullmatch(r'[^\d]*', re.sub(r'<!-- cell .*? -->.*?<!-- /cell -->|SEED=\d\.\.\d|\d+ s', '', figure_column)), row
+        figures = row.split(' | ')[-1]
+        typed = re.sub(r'<!-- cell .*? -->.*?<!-- /cell -->|threshold -?\d+', '', figures)
+        assert re.search(r'<!-- cell ', figures) and not re.search(r'\d', typed), row

@@ -466,7 +466,8 @@ def test_a_run_ends_with_a_summary(tiny, tmp_path):
     assert summary[2] == f"  greedy mean return {mean:.2f} over 3 test episodes: {verdict} the threshold of -110"
     evaluation = [line for line in result.stdout.splitlines() if line.startswith('Evaluation: ')]
     assert evaluation[0].startswith(f"Evaluation: greedy mean return {mean:.2f} ")
-    assert summary[3] == f'  files written: {tmp_path}/m.pth, model/training_log.csv, model/learning_curve.png'
+    assert summary[3] == (f'  files written: {tmp_path}/m.pth, model/training_log.csv, '
+                          'model/learning_curve.png, model/policy.png')
 
 
 @pytest.mark.parametrize('flag, value', [('ENV_ID', 'MountainCarContinuous-v0'), ('POLICY', 'lstm')])
