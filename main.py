@@ -10,8 +10,8 @@ A laptop CPU teaches the car to cross the mountain by the Gym criterion (a greed
 >= -110 on the standard 200-step env) in seconds, and stops at a confirmed -100 in under a
 minute. The file follows the article's sections, each a `# %%` cell (a notebook in VS Code,
 PyCharm, Spyder or jupytext). The algorithm, its loop, schedule and stop rule are here, each
-departure from the article with its reason; the env a default run steps is gymnasium's equations
-on arrays (plumbing/envs.py, named in 4.5); plumbing/ holds the rest (flags, files, logs, study).
+departure from the article with its reason; the env a default run steps is gymnasium's equations,
+stepped by plumbing/envs.py (named in 4.5); plumbing/ holds the rest (flags, files, logs, study).
 """
 
 import contextlib
@@ -62,7 +62,7 @@ DEVICE = 'auto'               # 'auto' (cpu; for POLICY='cnn', cuda if any), 'cp
 SEED = 0                      # seeds python, numpy, torch, the action sampler and the training envs
 # Why REINFORCE works here (README: How it works has the rest, each measured)
 ACTION_REPEAT = 8             # each action is held for this many env steps (article: 1)
-TRAIN_TIME_LIMIT = 2_000      # steps before a training episode is cut off; None: never (article)
+TRAIN_TIME_LIMIT = 2_000      # env steps before a training episode is cut off; None: never (article)
 NUM_ENVS = 4                  # environments stepped side by side, one batched forward pass
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
 ENTROPY_COEF = 0.0421         # weight of the entropy bonus that keeps the policy exploring
@@ -87,7 +87,7 @@ NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0,
 POLICY_AVERAGE = 0.603        # evaluate and save avg <- avg + this * (theta - avg); 1: theta itself
 SUCCESS_GUARD = True          # True: a batch where no episode reached the goal trains only H(pi)
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
-HIDE_VELOCITY = False         # True: the networks see the position only (for POLICY='lstm')
+HIDE_VELOCITY = False         # True: the policy sees the position only (POLICY='lstm'; V sees all)
 INIT_STD = 1.0                # Gaussian policy (continuous actions): sigma before training
 
 # The run: threads, budgets, evaluations and the stop rule's details, seeds, files, the study
@@ -99,7 +99,7 @@ CONFIRM_EPISODES = 1000       # greedy episodes, on fresh seeds, that must confi
 EVAL_INTERVAL = 50_000        # evaluate (and print a line) every this many env steps
 EVAL_EPISODES = 100           # greedy episodes in each evaluation, on seeds never trained on
 EVAL_GIVE_UP = True           # True: an evaluation ends once it can no longer pass (same verdict)
-VALIDATION_SEED = 1_000_000   # first seed of the periodic evaluations and of Optuna's objective
+VALIDATION_SEED = 1_000_000   # first seed of the evaluations' range (the study's starts: its last)
 TEST_SEED = 2_000_000         # first seed of the final evaluation of a run
 MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=False and RESUME
 RESUME = False                # True: continue training from the checkpoint at MODEL_PATH
@@ -393,9 +393,10 @@ POLICY_CLASSES = {cls.__name__: cls for cls in (PolicyNetwork, ContinuousPolicyN
 
 def compute_discounted_rewards(rewards, gamma, final_value=0.0):
     """3.2.2: G_t = sum_{j=0}^{T-1-t} gamma^j r_{t+j} + gamma^(T-t) G_T for every step t of an
-    episode of T steps, in one backward pass (the article summed the series afresh at every step,
-    O(T^2)). gamma: GAMMA^ACTION_REPEAT, one held action's (the env steps' rewards summed into r_t
-    are not discounted among themselves); final_value: G_T, 0 at the goal, V(s_T) RETURN_SCALE at a cut."""
+    episode of T steps, in one backward pass, as 3.2.2 does (the article's 4.3 update_policy summed
+    the series afresh at every step, O(T^2)). gamma: GAMMA^ACTION_REPEAT, one held action's (the
+    env steps' rewards summed into r_t are not discounted among themselves); final_value: G_T, 0
+    at the goal, V(s_T) RETURN_SCALE at a cut."""
     returns = np.empty(len(rewards), dtype=np.float32)
     cumulative_reward = final_value
     for t in reversed(range(len(rewards))):
@@ -424,7 +425,8 @@ class Episode:
 
 def reinforce_loss(policy_network, observations, actions, advantages, entropy_coef, lengths=None):
     """The loss whose gradient is minus the REINFORCE estimate (3.3.1), and the mean entropy:
-    loss = -mean_t[ log pi(a_t|s_t) * A_t ] - beta * H,  with  H = -sum_a pi(a|s) log pi(a|s)"""
+    loss = -mean_t[ log pi(a_t|s_t) * A_t ] - ENTROPY_COEF * mean_t H(pi(.|s_t)),  H = -sum_a pi(a|s)
+    log pi(a|s) (the Gaussian's: its differential entropy)"""
     pi = policy_network.distribution(observations, lengths)
     log_prob = pi.log_prob(actions)            # log pi(a_t|s_t)
     entropy = pi.entropy().mean()
@@ -467,13 +469,13 @@ def average_into(average, network, weight):
 
 class REINFORCE:
     """4.3: Monte-Carlo policy gradient (Williams, 1992), with a learned baseline. An update takes
-    the episodes finished since the last (EPISODES_PER_UPDATE, or fewer holding UPDATE_STEPS) and
-    one Adam step, its gradient's norm clipped to MAX_GRAD_NORM, on update_policy's loss
+    the episodes finished since the last (EPISODES_PER_UPDATE or more, fewer once they hold
+    UPDATE_STEPS) and one Adam step, its gradient's norm clipped to MAX_GRAD_NORM, on the loss
         loss = -mean_t[log pi(a_t|s_t) A_t] - ENTROPY_COEF mean_t H(pi(.|s_t)),  A_t = (D_t - mean D)
         / (std D + 1e-8),  D_t = G_t - V(s_t) RETURN_SCALE,  G_t = r_t + gamma^k G_{t+1}  (G_T: 0 at
         the goal, V(s_T) RETURN_SCALE at a cut; A_t = 0 in a batch without a success),
-    t an action held k = ACTION_REPEAT env steps, r_t their rewards' sum. With A_t = G_t, k = 1 and
-    no entropy, this is the article's estimate, grad J ~ mean_t grad log pi(a_t|s_t) G_t."""
+    t an action held k = ACTION_REPEAT env steps, r_t their rewards' sum. With A_t = G_t, k = 1, no
+    entropy, clipping, decay or averaging, and a sum for the mean, it is the article's estimate."""
 
     def __init__(self, envs, policy_network, value_network, config, device):
         self.envs, self.config, self.device = envs, config, device
@@ -482,7 +484,7 @@ class REINFORCE:
         self.average_policy = copy.deepcopy(policy_network)
         # gamma^k, k = ACTION_REPEAT: the returns look as far ahead in env steps whatever k is
         self.gamma = config['GAMMA'] ** config['ACTION_REPEAT']
-        # Each trainer its own Adams (the article's trials shared one); foreach: one call, same numbers
+        # Each trainer its own Adams (the article passed its Optuna wrapper); foreach: one call, same numbers
         betas = (config['ADAM_BETA1'], 0.999)
         self.optimizer = optim.Adam(policy_network.parameters(), lr=config['LEARNING_RATE'],
                                     betas=betas, foreach=True)
@@ -593,7 +595,7 @@ class REINFORCE:
         return self.policy_network.sample(torch.from_numpy(observations).to(self.device), self.rng)
 
     def update_policy(self, episodes):
-        """One gradient step of the policy (and of the baseline) on a batch of episodes."""
+        """One gradient step of the policy, and VALUE_UPDATES of the baseline, on a batch of episodes."""
         config = self.config
         # REINFORCE: the batch laid end to end, and G_t for every step (3.2). ADDED: G_T = V(s_T) at a cut
         observations = torch.from_numpy(np.concatenate([e.observations for e in episodes]))
@@ -609,8 +611,8 @@ class REINFORCE:
         advantages = compute_advantages(returns, baseline, config['NORMALIZE_ADVANTAGES'])
         if config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
             # ADDED: every episode was cut before the goal: the returns differ only by noise, which
-            # standardising would blow up. A_t = 0: pi's step follows the entropy bonus alone, back
-            # toward uniform, whose random walk reaches the goal (V and the average still update).
+            # standardising would blow up. A_t = 0: pi's step follows the entropy bonus (and Adam's
+            # momentum) toward uniform, whose random walk reaches the goal (V, the average update).
             advantages = torch.zeros_like(advantages)
         if config['MAX_LAG'] is not None:     # ADDED: learn only from recent steps (MAX_LAG)
             advantages = advantages * recent_steps(episodes, self.updates, config['MAX_LAG']).to(self.device)
