@@ -1,6 +1,7 @@
 """What each addition to the article's algorithm does: the default run with one change undone.
 
-    python benchmarks/ablations.py [SEEDS=0] [ROWS=0,1,...] [--heldout 1000] [--raw-steps 200000] [NAME=value ...]
+    python benchmarks/ablations.py [SEEDS=0] [ROWS=0,1,...] [--heldout 1000] [--raw-steps 200000]
+                                   [--record NAME] [NAME=value ...]
 
 Every row is main.py's default configuration with the flags shown, on the same budget
 (MAX_ENV_STEPS=6M, MAX_TRAIN_SECONDS=300, unless overridden). NAME=value arguments apply to
@@ -14,6 +15,7 @@ import statistics
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import record  # noqa: E402
 from time_to_solve import int_list_arg, main, measure_options, raw_steps_per_second, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
@@ -78,13 +80,22 @@ VARIANTS = [
 ]
 
 
-def row_line(name, flags, r):
+COLUMNS = ['change', 'flags', 'seed', 'steps to first eval >= -110', 'steps at stop', 'seconds',
+           'held-out mean (1000 starts)', 'success']
+
+
+def row_cells(name, flags, r):
     first = f"{r['first_steps'] / 1e6:.2f}M" if r['first_steps'] else 'never'
-    return (f"| {name} | {' '.join(flags) or '-'} | {r['seed']} | {first} | {r['steps'] / 1e6:.2f}M | "
-            f"{r['seconds']:.0f} | {r['heldout_mean']:.1f} | {r['heldout_success']:.0%} |")
+    return [name, ' '.join(flags) or '-', str(r['seed']), first, f"{r['steps'] / 1e6:.2f}M",
+            f"{r['seconds']:.0f}", f"{r['heldout_mean']:.1f}", f"{r['heldout_success']:.0%}"]
+
+
+def row_line(name, flags, r):
+    return '| ' + ' | '.join(row_cells(name, flags, r)) + ' |'
 
 
 def main_benchmark(argv):
+    command = record.command('ablations.py', argv)
     # ROWS=0,3,...: some of the variants, by their place in VARIANTS
     options, argv = measure_options(argv)
     chosen, argv = int_list_arg(argv, 'ROWS', range(len(VARIANTS)))
@@ -104,6 +115,10 @@ def main_benchmark(argv):
         print(row_line(*row))
     print(f"raw env, random actions: median {statistics.median(raw_rates):,.0f} steps/s (range "
           f"{min(raw_rates):,.0f} .. {max(raw_rates):,.0f}, one run before each row and one after)")
+    if options.record:
+        record.save(options.record, command, COLUMNS, [row_cells(*row) for row in rows],
+                    raw_rate=statistics.median(raw_rates))
+        print(f"recorded in benchmarks/results/{options.record}.json")
 
 
 if __name__ == '__main__':

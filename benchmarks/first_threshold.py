@@ -77,12 +77,6 @@ def first_crossing(seed, every, episodes, extra, first_start=HELDOUT_SEED):
     return scores
 
 
-def without_record(argv):
-    """argv less its --record NAME: the command that measured the record."""
-    i = argv.index('--record')
-    return argv[:i] + argv[i + 2:]
-
-
 def main_benchmark(argv):
     seeds, rest = int_list_arg(argv, 'SEEDS', [0, 1, 2, 3, 4])
     parser = argparse.ArgumentParser()
@@ -116,8 +110,7 @@ def main_benchmark(argv):
         columns = ['seed', f'env steps to the first held-out mean >= {threshold:g}',
                    'held-out mean there (+- standard error)', "the run's own evaluation there",
                    f"the run's first evaluation >= {threshold:g}, if sooner"]
-        command = ' '.join(['python benchmarks/first_threshold.py', *without_record(argv)])
-        record.save(args.record, command, columns, cells)
+        record.save(args.record, record.command('first_threshold.py', argv), columns, cells)
         print(f"recorded in benchmarks/results/{args.record}.json")
 
 

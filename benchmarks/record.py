@@ -55,6 +55,15 @@ def save(name, command, columns, rows, raw_rate=None):
     return record
 
 
+def command(script, argv):
+    """The command line that measured a record: the script and argv, less --record NAME."""
+    argv = list(argv)
+    if '--record' in argv:
+        i = argv.index('--record')
+        del argv[i:i + 2]
+    return ' '.join([f'python benchmarks/{script}', *argv])
+
+
 def load(name):
     with open(os.path.join(RESULTS, f'{name}.json'), encoding='utf-8') as f:
         return json.load(f)

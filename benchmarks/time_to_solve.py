@@ -97,6 +97,7 @@ def raw_steps_per_second(steps=RAW_STEPS):
 
 
 def main_benchmark(argv):
+    command = record.command('time_to_solve.py', argv)
     options, argv = measure_options(argv)
     seeds, extra = int_list_arg(argv, 'SEEDS', [0, 1, 2, 3, 4])
     rows, raw_rates = [], []
@@ -125,7 +126,6 @@ def main_benchmark(argv):
     cost = statistics.median(r['seconds'] for r in rows) * raw
     print(f"median seconds of training x raw steps/s = {cost / 1e6:.1f}M raw env steps")
     if options.record:
-        command = ' '.join(['python benchmarks/time_to_solve.py', *argv])
         record.save(options.record, command, columns, cells, raw_rate=raw)
         print(f"recorded in benchmarks/results/{options.record}.json")
 

@@ -225,3 +225,24 @@ def test_optimum_compares_a_checkpoint_start_by_start(tiny_model, tmp_path):
                        r'better than the best found on 0 ', out.stdout)
     assert best and played, out.stdout
     assert abs(float(best[1]) - float(played[1]) - float(played[2])) < 0.011   # printed to 0.01
+
+
+def test_a_benchmark_records_its_table_and_report_renders_it(tmp_path, monkeypatch):
+    import record
+    import report
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+    args = ['SEEDS=0', '--heldout', '20', '--raw-steps', '2000', *TINY, 'TRAINING_EPISODES=100000',
+            'MAX_ENV_STEPS=3000']
+    (tmp_path / 'run').mkdir()
+    out = run_benchmark('time_to_solve.py', [*args, '--record', 'tiny'], tmp_path / 'run')
+    assert out.returncode == 0, out.stderr
+    saved = record.load('tiny')
+    assert saved['command'] == 'python benchmarks/time_to_solve.py ' + ' '.join(args)
+    assert saved['commit'] and saved['date'] and saved['raw_env_steps_per_second'] > 0
+    [seed, median] = saved['rows']
+    assert seed[0] == '0' and median[0] == 'median' and len(seed) == len(saved['columns']) == 7
+    assert f"{seed[0]} | {seed[1]} | {seed[2]} | {seed[3]} | " in out.stdout     # what it printed
+    # report.py renders it between its markers, and quotes its cells
+    text = '<!-- record tiny -->\nold\n<!-- /record -->\n<!-- cell tiny median 4 -->?<!-- /cell -->'
+    rendered = report.rendered(text)
+    assert f"| {' | '.join(seed)} |" in rendered and f"-->{median[3]}<!-- /cell -->" in rendered
