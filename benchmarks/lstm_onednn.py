@@ -1,6 +1,6 @@
 """What oneDNN does to the LSTM policy's speed on the CPU, with and without it, side by side.
 
-    python benchmarks/lstm_onednn.py [--rounds 7] [--steps 8000] [--length 5000]
+    python benchmarks/lstm_onednn.py [--rounds 7] [--steps 8000] [--length 5000] [--record NAME]
 
 PyTorch's CPU LSTM hands each call to oneDNN (torch.backends.mkldnn) when it is enabled, as it
 is by default. RNNPolicyNetwork.step turns it off for its one-step calls; the update keeps it.
@@ -22,6 +22,7 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 import main  # noqa: E402
+import record  # noqa: E402
 
 FLAGS = ['POLICY=lstm', 'HIDE_VELOCITY=True', 'SAVE_MODEL=False', 'THREADS=1']
 
@@ -66,6 +67,7 @@ def main_benchmark():
     parser.add_argument('--rounds', type=int, default=7)
     parser.add_argument('--steps', type=int, default=8000)
     parser.add_argument('--length', type=int, default=5000, help="steps of each of the update's 4 episodes")
+    parser.add_argument('--record', metavar='NAME', help='write the table to benchmarks/results/NAME.json')
     args = parser.parse_args()
     torch.set_num_threads(1)
     config = main.parse_flags(FLAGS)
@@ -84,6 +86,14 @@ def main_benchmark():
           f"{c[False]:6.1f}, on {c[True]:6.1f}: x{c[True] / c[False]:.2f}")
     print(f"  update, 4 episodes of {args.length:,} steps: oneDNN on (main.py) {u[True]:6.1f}, "
           f"off {u[False]:6.1f}: x{u[False] / u[True]:.2f}")
+    if args.record:
+        record.save(args.record, record.command('lstm_onednn.py', sys.argv[1:]),
+                    [f'part (us per env step, medians of {args.rounds} rounds)', 'as main.py runs it',
+                     'the other way', "main.py's gain"],
+                    [['collection, 4 envs: oneDNN off', f"{c[False]:.1f}", f"{c[True]:.1f} (on)",
+                      f"{c[True] / c[False]:.2f}x"],
+                     [f'update, 4 episodes of {args.length:,} steps: oneDNN on', f"{u[True]:.1f}",
+                      f"{u[False]:.1f} (off)", f"{u[False] / u[True]:.2f}x"]])
 
 
 if __name__ == '__main__':

@@ -1,6 +1,7 @@
 """Where a training step's time goes: microseconds per env step, by part.
 
-    python benchmarks/where_time_goes.py [--rounds 15] [--steps 16000] [--batch 32] [--late-repeats 200] [NAME=value ...]
+    python benchmarks/where_time_goes.py [--rounds 15] [--steps 16000] [--batch 32] [--late-repeats 200]
+                                         [--record NAME] [NAME=value ...]
 
 The collector is timed three ways, in alternating rounds in one process (so that the machine's
 drift hits all of them alike), and the differences give each part's cost:
@@ -23,6 +24,7 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 import main  # noqa: E402
+import record  # noqa: E402
 
 
 class RandomActions(main.REINFORCE):
@@ -105,6 +107,7 @@ def main_benchmark():
     parser.add_argument('--steps', type=int, default=16_000)
     parser.add_argument('--batch', type=int, default=32, help='episodes of 5,000 rows in the big batch')
     parser.add_argument('--late-repeats', type=int, default=200, help='updates timed on the late batch')
+    parser.add_argument('--record', metavar='NAME', help='write the tables to benchmarks/results/NAME-collection.json, NAME-update.json')
     parser.add_argument('flags', nargs='*', help='NAME=value flags for main.py')
     args = parser.parse_args()
     c = collector_costs(args.rounds, args.steps, args.flags)
@@ -114,11 +117,23 @@ def main_benchmark():
     print(f"  => forward pass and sampling {c['full'] - c['no forward pass']:5.2f}, "
           f"recording {c['no forward pass'] - c['no forward, no record']:5.2f}, "
           f"env.step and the loop {c['no forward, no record']:5.2f}")
+    big, late = {}, {}
     for threads in (1, 2):
-        print(f"update, us per batch step, THREADS={threads}: {update_cost(threads, args.batch):5.2f}")
+        big[threads] = update_cost(threads, args.batch)
+        print(f"update, us per batch step, THREADS={threads}: {big[threads]:5.2f}")
     for threads in (1, 2):
-        ms, n, rows = late_update_ms(threads, args.flags, args.late_repeats)
-        print(f"update of a late batch ({n} episodes of {rows} rows), ms, THREADS={threads}: {ms:5.2f}")
+        late[threads], n, rows = late_update_ms(threads, args.flags, args.late_repeats)
+        print(f"update of a late batch ({n} episodes of {rows} rows), ms, THREADS={threads}: {late[threads]:5.2f}")
+    if args.record:
+        command = record.command('where_time_goes.py', sys.argv[1:])
+        record.save(f'{args.record}-collection', command, ['part', 'us per env step'], [
+            ['collection, all of it', f"{c['full']:.2f}"],
+            ["the env's step and the loop", f"{c['no forward, no record']:.2f}"],
+            ['the forward pass and sampling', f"{c['full'] - c['no forward pass']:.2f}"],
+            ['recording the steps', f"{c['no forward pass'] - c['no forward, no record']:.2f}"]])
+        record.save(f'{args.record}-update', command, ['update', 'THREADS=1', 'THREADS=2'], [
+            [f'us per batch step ({args.batch} episodes of 5,000 steps)', f"{big[1]:.2f}", f"{big[2]:.2f}"],
+            [f'ms for a late batch ({n} episodes of {rows} actions)', f"{late[1]:.2f}", f"{late[2]:.2f}"]])
 
 
 if __name__ == '__main__':

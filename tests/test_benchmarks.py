@@ -246,3 +246,33 @@ def test_a_benchmark_records_its_table_and_report_renders_it(tmp_path, monkeypat
     text = '<!-- record tiny -->\nold\n<!-- /record -->\n<!-- cell tiny median 4 -->?<!-- /cell -->'
     rendered = report.rendered(text)
     assert f"| {' | '.join(seed)} |" in rendered and f"-->{median[3]}<!-- /cell -->" in rendered
+
+
+@pytest.mark.parametrize('name, args, records', [
+    ('few_cars.py', ['--calls', '20', '--cars', '1,20'], {'x': 2}),
+    ('where_time_goes.py', ['--rounds', '1', '--steps', '400', '--batch', '1', '--late-repeats', '2'],
+     {'x-collection': 4, 'x-update': 2}),
+    ('lstm_onednn.py', ['--rounds', '1', '--steps', '200', '--length', '100'], {'x': 2}),
+    ('frame_cost.py', ['--steps', '200', '--repeats', '1', '--frame-steps', '100', '--runs', '1'], {'x': 4}),
+])
+def test_each_benchmark_records_the_table_of_its_section(tmp_path, monkeypatch, name, args, records):
+    import record
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+    (tmp_path / 'run').mkdir()
+    out = run_benchmark(name, [*args, '--record', 'x'], tmp_path / 'run')
+    assert out.returncode == 0, out.stderr
+    for written, n_rows in records.items():
+        new = record.load(written)
+        assert new['command'] == f"python benchmarks/{name} {' '.join(args)}" and len(new['rows']) == n_rows
+        # the same table as the shipped record of the benchmark's section, row by row
+        section = {'few_cars.py': 'few_cars', 'lstm_onednn.py': 'lstm_onednn', 'frame_cost.py': 'frame_cost',
+                   'where_time_goes.py': written.replace('x', 'where_time_goes')}[name]
+        monkeypatch.setattr(record, 'RESULTS', os.path.join(ROOT, 'benchmarks', 'results'))
+        shipped = record.load(section)
+        monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+        def shape(texts):        # the labels, their counts (rounds, steps, episodes) aside
+            return [re.sub(r'\d[\d,]*', 'N', text) for text in texts]
+        assert shape(new['columns']) == shape(shipped['columns'])
+        assert all(len(row) == len(new['columns']) for row in new['rows'])
+        if name != 'few_cars.py':              # a row per car count asked for
+            assert shape(row[0] for row in new['rows']) == shape(row[0] for row in shipped['rows'])
