@@ -1,7 +1,7 @@
 """Throughput and memory, side by side in one run on this machine.
 
     python benchmarks/throughput.py [--steps 1000000] [--common-steps 20000] [--long-steps 1500000]
-                                    [--repeats 5]
+                                    [--repeats 5] [--raw-steps 200000] [--record NAME]
 
 Each measurement runs in a fresh subprocess (so peak RSS is its own), one after another:
   raw      gymnasium's MountainCar-v0 with random actions: the ceiling (every "x raw" is of it)
@@ -28,6 +28,7 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, '..'))
+import record  # noqa: E402
 
 
 def peak_rss_mb():
@@ -120,7 +121,9 @@ def main_benchmark():
     parser.add_argument('--common-steps', type=int, default=20_000)
     parser.add_argument('--long-steps', type=int, default=1_500_000)
     parser.add_argument('--repeats', type=int, default=5)
+    parser.add_argument('--raw-steps', type=int, default=200_000, help='steps of each timing of the raw env')
     parser.add_argument('--worker', choices=sorted(WORKERS))
+    parser.add_argument('--record', metavar='NAME', help='write the table to benchmarks/results/NAME.json')
     parser.add_argument('extra', nargs='*')
     args = parser.parse_args()
     if args.worker:
@@ -133,11 +136,11 @@ def main_benchmark():
     # --repeats times, each between two measurements of the raw rate; a ratio divides main.py's
     # rate by the mean of the two raw rates around it (THREADS=1, one thread in the update, in
     # the same rounds). Shown: every ratio and their median, and the median run of each kind.
-    raws, ours_runs, one_thread_runs, ratios, one_thread_ratios = [measure('raw', 200_000)], [], [], [], []
+    raws, ours_runs, one_thread_runs, ratios, one_thread_ratios = [measure('raw', args.raw_steps)], [], [], [], []
     for _ in range(args.repeats):
         ours_runs.append(measure('ours', args.steps))
         one_thread_runs.append(measure('ours', args.steps, ['THREADS=1']))
-        raws.append(measure('raw', 200_000))
+        raws.append(measure('raw', args.raw_steps))
         raw_rate = (rate(raws[-2]) + rate(raws[-1])) / 2
         ratios.append(rate(ours_runs[-1]) / raw_rate)
         one_thread_ratios.append(rate(one_thread_runs[-1]) / raw_rate)
@@ -173,6 +176,12 @@ def main_benchmark():
               + ', '.join(f'{r:.2f}x' for r in values) + f" (median {values[len(values) // 2]:.2f}x)")
     print(f"main.py / article on the same {args.common_steps:,} steps: "
           f"{rate(ours_common) / rate(article_common):.0f}x")
+    if args.record:
+        record.save(args.record, record.command('throughput.py', sys.argv[1:]),
+                    ['what', 'env steps', 'seconds', 'steps/s', 'x raw', 'peak RSS'],
+                    [[name, f"{r['steps']:,}", f"{r['seconds']:.1f}", f"{rate(r):,.0f}",
+                      f"{rate(r) / raw_rate:.2f}", f"{r['peak_rss_mb']:.0f} MB"] for name, r in rows],
+                    raw_rate=raw_rate)
 
 
 if __name__ == '__main__':

@@ -254,6 +254,8 @@ def test_a_benchmark_records_its_table_and_report_renders_it(tmp_path, monkeypat
      {'x-collection': 4, 'x-update': 2}),
     ('lstm_onednn.py', ['--rounds', '1', '--steps', '200', '--length', '100'], {'x': 2}),
     ('frame_cost.py', ['--steps', '200', '--repeats', '1', '--frame-steps', '100', '--runs', '1'], {'x': 4}),
+    ('throughput.py', ['--steps', '2000', '--common-steps', '300', '--long-steps', '2000', '--repeats', '1',
+                       '--raw-steps', '2000'], {'x': 8}),
 ])
 def test_each_benchmark_records_the_table_of_its_section(tmp_path, monkeypatch, name, args, records):
     import record
@@ -266,6 +268,7 @@ def test_each_benchmark_records_the_table_of_its_section(tmp_path, monkeypatch, 
         assert new['command'] == f"python benchmarks/{name} {' '.join(args)}" and len(new['rows']) == n_rows
         # the same table as the shipped record of the benchmark's section, row by row
         section = {'few_cars.py': 'few_cars', 'lstm_onednn.py': 'lstm_onednn', 'frame_cost.py': 'frame_cost',
+                   'throughput.py': 'throughput',
                    'where_time_goes.py': written.replace('x', 'where_time_goes')}[name]
         monkeypatch.setattr(record, 'RESULTS', os.path.join(ROOT, 'benchmarks', 'results'))
         shipped = record.load(section)
@@ -274,5 +277,6 @@ def test_each_benchmark_records_the_table_of_its_section(tmp_path, monkeypatch, 
             return [re.sub(r'\d[\d,]*', 'N', text) for text in texts]
         assert shape(new['columns']) == shape(shipped['columns'])
         assert all(len(row) == len(new['columns']) for row in new['rows'])
-        if name != 'few_cars.py':              # a row per car count asked for
+        # few_cars: a row per car count asked for; throughput: its shipped rows were named by hand
+        if name not in ('few_cars.py', 'throughput.py'):
             assert shape(row[0] for row in new['rows']) == shape(row[0] for row in shipped['rows'])
