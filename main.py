@@ -16,11 +16,15 @@ stepped by plumbing/envs.py (named in 4.5); plumbing/ holds the rest (flags, fil
 
 import contextlib
 import copy
+import os
 import random
 import sys
 import time
 from dataclasses import dataclass
 
+# Read once, when torch loads OpenMP: a thread of the update that waits for another sleeps rather
+# than spins, or beside a busy process it holds the core the other needs (benchmarks: busy_machine).
+os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
 import gymnasium as gym
 import numpy as np
 import optuna

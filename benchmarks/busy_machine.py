@@ -1,0 +1,72 @@
+"""Each network's run alone, and beside one busy single-threaded process, side by side.
+
+    python benchmarks/busy_machine.py [--networks mlp,gaussian,lstm,cnn] [--waits PASSIVE]
+                                      [--record NAME] [NAME=value ...]
+
+For each network (its variant, SEED=0, no video), main.py's whole process is timed alone, then
+while another process spins on one core (`while True: pass`), one after the other. PyTorch's
+update runs on THREADS=2 threads, which meet at the end of every parallel piece of work: with
+OpenMP's active wait a thread that arrives first spins, holding a core the busy process needs,
+while the thread it waits for has none. main.py sets OMP_WAIT_POLICY=PASSIVE (the waiting thread
+sleeps); --waits ACTIVE measures OpenMP's own default beside it. The run is the same run either
+way (the same env steps): only its seconds change.
+"""
+import argparse
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import record  # noqa: E402
+
+MAIN = os.path.join(HERE, '..', 'main.py')
+NETWORKS = {'mlp': [], 'gaussian': ['ENV_ID=MountainCarContinuous-v0'],
+            'lstm': ['POLICY=lstm', 'HIDE_VELOCITY=True'], 'cnn': ['POLICY=cnn']}
+
+
+def timed_run(flags, wait, busy):
+    """Seconds of main.py's whole process with flags, and its env steps; busy: beside a process
+    that spins on one core."""
+    folder = tempfile.mkdtemp(prefix='busy_machine_')
+    env = {**os.environ, 'OMP_WAIT_POLICY': wait, 'SDL_VIDEODRIVER': 'dummy'}
+    spinner = subprocess.Popen([sys.executable, '-c', 'while True: pass']) if busy else None
+    try:
+        start = time.perf_counter()
+        out = subprocess.run([sys.executable, MAIN, 'SAVE_VIDEO=False', f'MODEL_PATH={folder}/m.pth',
+                              'LOG_PATH=None', 'CURVE_PATH=None', 'PICTURE_PATH=None', *flags],
+                             capture_output=True, text=True, cwd=folder, env=env, check=True)
+        seconds = time.perf_counter() - start
+    finally:
+        if spinner is not None:
+            spinner.kill()
+            spinner.wait()
+    return seconds, re.search(r'([\d,]+) env steps in ', out.stdout)[1]
+
+
+def main_benchmark(argv):
+    parser = argparse.ArgumentParser()
+    parser.add_argument('--networks', default='mlp,gaussian,lstm,cnn')
+    parser.add_argument('--waits', default='PASSIVE', help="OMP_WAIT_POLICY values (main.py's: PASSIVE)")
+    parser.add_argument('--record', metavar='NAME', help='write the table to benchmarks/results/NAME.json')
+    args, extra = parser.parse_known_args(argv)
+    columns = ['network', 'OMP_WAIT_POLICY', 'seconds alone', 'beside a busy process', 'ratio', 'env steps']
+    print(' | '.join(columns))
+    rows = []
+    for network in args.networks.split(','):
+        for wait in args.waits.split(','):
+            alone, steps = timed_run([*NETWORKS[network], *extra], wait, busy=False)
+            busy, busy_steps = timed_run([*NETWORKS[network], *extra], wait, busy=True)
+            assert busy_steps == steps, (network, wait, steps, busy_steps)     # the same run
+            rows.append([network, wait, f"{alone:.1f}", f"{busy:.1f}", f"{busy / alone:.2f}x", steps])
+            print(' | '.join(rows[-1]), flush=True)
+    if args.record:
+        record.save(args.record, record.command('busy_machine.py', argv), columns, rows)
+        print(f"recorded in benchmarks/results/{args.record}.json")
+
+
+if __name__ == '__main__':
+    main_benchmark(sys.argv[1:])
