@@ -71,8 +71,10 @@ def malformed(saved):
         return "no 'model' weights"
     if not (isinstance(network, dict) and isinstance(network.get('hidden_dim'), int)):
         return "no 'network' entry"
-    if not (isinstance(config, dict) and isinstance(saved.get('policy_class', ''), str)):
+    if not isinstance(config, dict):
         return "no 'config' entry"
+    if not isinstance(saved.get('policy_class', ''), str):
+        return "no 'policy_class' name"
     return None
 
 

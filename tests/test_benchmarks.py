@@ -280,3 +280,18 @@ def test_each_benchmark_records_the_table_of_its_section(tmp_path, monkeypatch, 
         # few_cars: a row per car count asked for; throughput: its shipped rows were named by hand
         if name not in ('few_cars.py', 'throughput.py'):
             assert shape(row[0] for row in new['rows']) == shape(row[0] for row in shipped['rows'])
+
+
+def test_busy_machine_times_a_run_alone_and_beside_a_busy_process(tmp_path, monkeypatch):
+    import record
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+    (tmp_path / 'run').mkdir()
+    out = run_benchmark('busy_machine.py', ['--networks', 'mlp', '--record', 'x', *TINY,
+                                            'MAX_ENV_STEPS=2000', 'EVAL_EPISODES=3'], tmp_path / 'run')
+    assert out.returncode == 0, out.stderr
+    [row] = record.load('x')['rows']
+    network, wait, alone, busy, ratio, steps = row
+    assert (network, wait) == ('mlp', 'PASSIVE') and float(alone) > 0 and float(busy) > 0
+    assert ratio == f"{float(busy) / float(alone):.2f}x" or abs(float(ratio[:-1]) - float(busy) / float(alone)) < 0.02
+    assert int(steps.replace(',', '')) >= 2000                  # the same run both times (checked there)
+    assert list((tmp_path / 'run').iterdir()) == []
