@@ -1,6 +1,7 @@
 """The best return there is on each held-out start, and how far a trained policy is from it.
 
     python benchmarks/optimum.py [MODEL_PATH] [--repeat 8] [--episodes 1000] [--cell 1e-3 1e-4]
+                                 [--record NAME]
 
 MountainCar-v0 is deterministic once it has started, so the best that any policy can do from a
 start is the shortest sequence of actions that takes the car to the flag. This finds it
@@ -25,6 +26,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [HERE, os.path.join(HERE, '..')]
 import main  # noqa: E402
+import record  # noqa: E402
 from main import ActionRepeat  # noqa: E402
 from plumbing.envs import car_step  # noqa: E402
 from time_to_solve import HELDOUT_EPISODES, HELDOUT_SEED  # noqa: E402
@@ -103,26 +105,47 @@ def policy_returns(path, n_episodes):
     return np.array(result['returns']), policy.action_repeat
 
 
-if __name__ == '__main__':
+def figures(best, played):
+    """The rows of the record: the best returns, and how far the played ones are behind them."""
+    rows = [['the best return, mean over the starts', f"{best.mean():.2f}"],
+            ['the best return, range', f"{best.min():.0f} .. {best.max():.0f}"]]
+    if played is not None:
+        lost = best - played       # steps behind the best (a step costs -1)
+        rows += [['the policy: greedy mean return', f"{played.mean():.2f}"],
+                 ['the policy: steps a start behind the best, mean', f"{lost.mean():.2f}"],
+                 ['the policy: steps behind, median', f"{np.median(lost):.0f}"],
+                 ['the policy: steps behind, at most', f"{lost.max():.0f}"],
+                 ['the policy: starts at the best', f"{np.mean(lost == 0):.1%}"],
+                 ['the policy: starts within 2 steps of it', f"{np.mean(lost <= 2):.1%}"],
+                 ['the policy: starts more than 10 steps behind', f"{np.mean(lost > 10):.1%}"],
+                 ['the policy: starts better than the best found (a search that lost its best)',
+                  f"{np.sum(lost < 0)}"]]
+    return rows
+
+
+def main_benchmark(argv):
     parser = argparse.ArgumentParser()
     parser.add_argument('model_path', nargs='?', help='a checkpoint to compare (optional)')
     parser.add_argument('--repeat', type=int, help="ACTION_REPEAT (default: the checkpoint's, or 8)")
     parser.add_argument('--episodes', type=int, default=HELDOUT_EPISODES)
     parser.add_argument('--cell', type=float, nargs=2, default=CELL, metavar=('POSITION', 'VELOCITY'))
-    args = parser.parse_args()
+    parser.add_argument('--record', metavar='NAME', help='write the figures to benchmarks/results/NAME.json')
+    args = parser.parse_args(argv)
     played = None
     repeat = args.repeat or main.ACTION_REPEAT
     if args.model_path:
         played, policy_repeat = policy_returns(args.model_path, args.episodes)
         repeat = args.repeat or policy_repeat
     best = best_returns(args.episodes, repeat, tuple(args.cell))
-    print(f"{ENV_ID}, ACTION_REPEAT={repeat}, cells of {args.cell[0]:g} x {args.cell[1]:g}: "
-          f"the best return on each of {args.episodes} held-out starts, mean {best.mean():.2f} "
-          f"(range {best.min():.0f} .. {best.max():.0f})")
-    if played is not None:
-        lost = best - played
-        print(f"{args.model_path}: greedy mean return {played.mean():.2f}; it loses "
-              f"{lost.mean():.2f} steps a start to the best (median {np.median(lost):.0f}, at most "
-              f"{lost.max():.0f}); {np.mean(lost == 0):.1%} of starts at the best, "
-              f"{np.mean(lost <= 2):.1%} within 2 steps, {np.mean(lost > 10):.1%} more than 10 behind; "
-              f"better than the best found on {np.sum(lost < 0)} (a search that lost its best)")
+    print(f"{ENV_ID}, ACTION_REPEAT={repeat}, cells of {args.cell[0]:g} x {args.cell[1]:g}, "
+          f"{args.episodes} held-out starts:")
+    rows = figures(best, played)
+    for what, value in rows:
+        print(f"  {what}: {value}")
+    if args.record:
+        record.save(args.record, record.command('optimum.py', argv), ['what', 'value'], rows)
+        print(f"recorded in benchmarks/results/{args.record}.json")
+
+
+if __name__ == '__main__':
+    main_benchmark(sys.argv[1:])

@@ -41,13 +41,16 @@ def machine():
     return f"{platform.machine()}, {os.cpu_count()} cores, {cpu or platform.system()}"
 
 
-def save(name, command, columns, rows, raw_rate=None):
+def save(name, command, columns, rows, raw_rate=None, data=None):
     """Writes the record NAME: the table (columns, rows of cells as text) that command measured
-    now, on this machine; raw_rate: the raw env's steps a second in the same run, if measured."""
+    now, on this machine; raw_rate: the raw env's steps a second in the same run, if measured;
+    data: what a picture is drawn from (for instance each run's checks), if any."""
     record = {'name': name, 'command': command, 'commit': commit(),
               'date': datetime.date.today().isoformat(), 'machine': machine(),
               'raw_env_steps_per_second': raw_rate, 'columns': list(columns),
               'rows': [[str(cell) for cell in row] for row in rows]}
+    if data is not None:
+        record['data'] = data
     os.makedirs(RESULTS, exist_ok=True)
     with open(os.path.join(RESULTS, f'{name}.json'), 'w', encoding='utf-8') as f:
         json.dump(record, f, indent=1, ensure_ascii=False)

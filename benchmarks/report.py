@@ -27,6 +27,15 @@ TABLE = re.compile(r'(<!-- record (\S+) -->\n)(.*?)(<!-- /record -->)', re.S)
 CELL = re.compile(r'(<!-- cell (\S+) (\S+) (\d+) -->)(.*?)(<!-- /cell -->)')
 
 
+def loaded(name):
+    """The record NAME, or a one-line exit naming the command that writes it."""
+    try:
+        return load(name)
+    except FileNotFoundError:
+        raise SystemExit(f"report.py: a document quotes record {name}, and benchmarks/results/{name}.json "
+                         f"is missing: run its benchmark with --record {name}")
+
+
 def table(record):
     """The record's table in Markdown, with a line that says what measured it."""
     lines = ['| ' + ' | '.join(record['columns']) + ' |', '|' + '---|' * len(record['columns'])]
@@ -41,7 +50,7 @@ def cell(name, row, column):
     """The cell of record name in the given column of the row that ROW names: 'text', the row
     whose first cell is text; 'a/b', whose first two cells are a and b; or 'N:text', whose N-th
     cell is text ('~' stands for a space)."""
-    record = load(name)
+    record = loaded(name)
     if ':' in row and row.split(':')[0].isdigit():
         k, label = row.split(':', 1)
         matches = [r for r in record['rows'] if r[int(k) - 1] == label.replace('~', ' ')]
@@ -55,7 +64,7 @@ def cell(name, row, column):
 
 def rendered(text):
     """text with every record's table and every quoted cell as the record has them."""
-    text = TABLE.sub(lambda m: m[1] + table(load(m[2])) + m[4], text)
+    text = TABLE.sub(lambda m: m[1] + table(loaded(m[2])) + m[4], text)
     return CELL.sub(lambda m: m[1] + cell(m[2], m[3], m[4]) + m[6], text)
 
 

@@ -1,6 +1,6 @@
 """Kills a training run with SIGKILL at random moments, many times, and checks what it leaves.
 
-    python benchmarks/sigkill.py [KILLS]          (default 50)
+    python benchmarks/sigkill.py [KILLS] [--record NAME]          (KILLS: default 50)
 
 Each round starts `python main.py` (RESUME=True after the first round, so the run goes on
 from its checkpoint), waits until training is under way, then a random 0 to 1.5 s, and kills
@@ -10,6 +10,7 @@ main.load_policy, that the training log reads back, and it counts the temporary 
 the next round's start must remove those (remove_stale_temporaries). Prints one line a kill
 and a summary; exits 1 if any check failed.
 """
+import argparse
 import glob
 import os
 import random
@@ -22,6 +23,8 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import main  # noqa: E402
+sys.path.insert(0, os.path.join(ROOT, 'benchmarks'))
+import record  # noqa: E402
 from plumbing import checkpoints  # noqa: E402
 from plumbing.training_log import read_training_log  # noqa: E402
 
@@ -50,7 +53,7 @@ def temporaries(folder):
     return sorted(os.path.basename(p) for p in glob.glob(os.path.join(folder, 'model', '.*.tmp*')))
 
 
-def main_(kills):
+def main_(kills, record_name=None, argv=()):
     rng = random.Random(0)
     failures, mid_write, removed = [], 0, 0
     with tempfile.TemporaryDirectory() as folder:
@@ -90,8 +93,18 @@ def main_(kills):
           f"temporary file (killed mid-write), {removed} of them removed by the next start")
     for failure in failures:
         print(failure)
+    if record_name:
+        record.save(record_name, record.command('sigkill.py', argv),
+                    ['kills', 'the model loaded after', 'kills that left a temporary (mid-write)',
+                     'of them removed by the next start', 'checks failed'],
+                    [[kills, kills - len(failures), mid_write, removed, len(failures)]])
+        print(f"recorded in benchmarks/results/{record_name}.json")
     return 1 if failures else 0
 
 
 if __name__ == '__main__':
-    sys.exit(main_(int(sys.argv[1]) if len(sys.argv) > 1 else 50))
+    parser = argparse.ArgumentParser()
+    parser.add_argument('kills', nargs='?', type=int, default=50)
+    parser.add_argument('--record', metavar='NAME', help='write the counts to benchmarks/results/NAME.json')
+    arguments = parser.parse_args()
+    sys.exit(main_(arguments.kills, arguments.record, sys.argv[1:]))

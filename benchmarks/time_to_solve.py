@@ -1,13 +1,15 @@
 """Time to solve: the default run for SEED=0..4, and its model on 1,000 held-out starts.
 
-    python benchmarks/time_to_solve.py [SEEDS=0,1,2,3,4] [--heldout 1000] [--raw-steps 200000]
-                                       [--record NAME] [NAME=value ...]
+    python benchmarks/time_to_solve.py [SEEDS=0,1,2,3,4] [--heldout 1000] [--starts 3000000]
+                                       [--raw-steps 200000] [--record NAME] [NAME=value ...]
 
 For each seed it runs main.py's default configuration (no video; its model, log and curve
 under /tmp) and reports the env steps and wall time until a periodic evaluation first met the
 env's threshold (-110), the steps and time when the run stopped, and the greedy mean return of
 the saved model over 1,000 starts from seeds that neither training nor any evaluation used.
 Extra NAME=value arguments are passed to main.py, so the same script measures any variant.
+--starts moves those starts (to validation starts, 1,900,000 say, with training seeds
+SEEDS=100,...: how a choice is made without looking at what the benchmarks hold out).
 
 Before each seed and after the last, it times the raw env (random actions, no learning), so
 every time can be read as a cost in raw env steps (seconds x raw steps/s) and compared across
@@ -29,7 +31,7 @@ HELDOUT_EPISODES = 1000
 RAW_STEPS = 200_000        # each timing of the raw env
 
 
-def solve_one(seed, extra, heldout_episodes=HELDOUT_EPISODES):
+def solve_one(seed, extra, heldout_episodes=HELDOUT_EPISODES, first_start=HELDOUT_SEED):
     folder = tempfile.mkdtemp(prefix=f'time_to_solve_{seed}_')
     # every file of the run in its own folder: a user's model, log and curve stay as they are
     config = main.parse_flags([f'SEED={seed}', 'SAVE_VIDEO=False', f'MODEL_PATH={folder}/model.pth',
@@ -40,7 +42,7 @@ def solve_one(seed, extra, heldout_episodes=HELDOUT_EPISODES):
     threshold = main.reward_threshold(config['ENV_ID'])
     first = next((r for r in summary['history'] if r['mean'] >= threshold), None)
     policy = main.load_policy(config['MODEL_PATH'])
-    heldout = main.evaluate_policy(policy, config['ENV_ID'], heldout_episodes, HELDOUT_SEED)
+    heldout = main.evaluate_policy(policy, config['ENV_ID'], heldout_episodes, first_start)
     return {'seed': seed,
             'first_steps': first and first['env_steps'], 'first_seconds': first and first['seconds'],
             'steps': summary['env_steps'], 'seconds': summary['train_seconds'],
@@ -66,11 +68,12 @@ def int_list_arg(argv, name, default):
 
 
 def measure_options(argv):
-    """--heldout N (the held-out starts, 1,000), --raw-steps N (each timing of the raw env,
-    200,000) and --record NAME (write the table to benchmarks/results/NAME.json), and the rest of
-    argv."""
+    """--heldout N (the held-out starts, 1,000), --starts N (the first one's seed, 3,000,000),
+    --raw-steps N (each timing of the raw env, 200,000) and --record NAME (write the table to
+    benchmarks/results/NAME.json), and the rest of argv."""
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument('--heldout', type=int, default=HELDOUT_EPISODES)
+    parser.add_argument('--starts', type=int, default=HELDOUT_SEED)
     parser.add_argument('--raw-steps', type=int, default=RAW_STEPS)
     parser.add_argument('--record', metavar='NAME')
     return parser.parse_known_args(argv)
@@ -103,23 +106,24 @@ def main_benchmark(argv):
     rows, raw_rates = [], []
     for seed in seeds:
         raw_rates.append(raw_steps_per_second(options.raw_steps))
-        rows.append(solve_one(seed, extra, options.heldout))
+        rows.append(solve_one(seed, extra, options.heldout, options.starts))
     raw_rates.append(raw_steps_per_second(options.raw_steps))
     raw = statistics.median(raw_rates)
     mark = f"{main.reward_threshold(main.parse_flags(extra)['ENV_ID']):g}"   # -110, or 90 (continuous)
+    starts = 'held-out' if options.starts == HELDOUT_SEED else f"from seed {options.starts:,}"
     columns = ['seed', f'env steps to first eval >= {mark}', 'seconds', 'env steps at stop', 'seconds',
-               'held-out mean', 'held-out success']
+               f'{starts} mean', f'{starts} success']
     print(f"\nseed | steps to first eval >= {mark} | seconds | steps at stop | seconds | "
-          f"held-out mean ({options.heldout}) | success")
+          f"{starts} mean ({options.heldout}) | success")
     cells = table_rows(rows)
     for row in cells[:-1]:
         print(' | '.join(row))
     print(f"steps to first {mark}: {describe([r['first_steps'] for r in rows], lambda v: f'{v / 1e6:.2f}M')}")
     print(f"seconds to first {mark}: {describe([r['first_seconds'] for r in rows], lambda v: f'{v:.0f} s')}")
     print(f"seconds of training: {describe([r['seconds'] for r in rows], lambda v: f'{v:.0f} s')}")
-    print(f"held-out greedy mean return: {describe([r['heldout_mean'] for r in rows], lambda v: f'{v:.2f}')}")
+    print(f"{starts} greedy mean return: {describe([r['heldout_mean'] for r in rows], lambda v: f'{v:.2f}')}")
     solved = sum(r['heldout_mean'] >= float(mark) for r in rows)
-    print(f"seeds whose held-out mean >= {mark}: {solved} of {len(rows)}")
+    print(f"seeds whose {starts} mean >= {mark}: {solved} of {len(rows)}")
     print(f"raw env, random actions: median {raw:,.0f} steps/s "
           f"(range {min(raw_rates):,.0f} .. {max(raw_rates):,.0f}, {len(raw_rates)} runs of "
           f"{options.raw_steps:,} steps)")

@@ -215,16 +215,18 @@ def test_optimum_finds_nothing_shorter_than_what_it_found():
     assert optimum.shortest_actions(car, car.state, repeat=8, limit=steps - 1) is None
 
 
-def test_optimum_compares_a_checkpoint_start_by_start(tiny_model, tmp_path):
-    model = tiny_model
-    out = run_benchmark('optimum.py', [str(model), '--episodes', '4'], tmp_path)
+def test_optimum_compares_a_checkpoint_start_by_start_and_records_it(tiny_model, tmp_path, monkeypatch):
+    import record
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+    out = run_benchmark('optimum.py', [str(tiny_model), '--episodes', '4', '--record', 'x'], tmp_path)
     assert out.returncode == 0, out.stderr
-    best = re.search(r'^MountainCar-v0, ACTION_REPEAT=8, .*: the best return on each of 4 held-out '
-                     r'starts, mean (-[\d.]+)', out.stdout, re.MULTILINE)
-    played = re.search(r'greedy mean return (-[\d.]+); it loses ([\d.]+) steps a start to the best.*'
-                       r'better than the best found on 0 ', out.stdout)
-    assert best and played, out.stdout
-    assert abs(float(best[1]) - float(played[1]) - float(played[2])) < 0.011   # printed to 0.01
+    assert out.stdout.startswith('MountainCar-v0, ACTION_REPEAT=8, cells of 0.001 x 0.0001, 4 held-out starts:')
+    figures = dict(record.load('x')['rows'])
+    best, played = float(figures['the best return, mean over the starts']), float(figures['the policy: greedy mean return'])
+    behind = float(figures['the policy: steps a start behind the best, mean'])
+    assert abs(best - played - behind) < 0.011                   # printed to 0.01
+    assert figures['the policy: starts better than the best found (a search that lost its best)'] == '0'
+    assert f"  the policy: steps behind, at most: {figures['the policy: steps behind, at most']}" in out.stdout
 
 
 def test_a_benchmark_records_its_table_and_report_renders_it(tmp_path, monkeypatch):
@@ -253,7 +255,8 @@ def test_a_benchmark_records_its_table_and_report_renders_it(tmp_path, monkeypat
     ('where_time_goes.py', ['--rounds', '1', '--steps', '400', '--batch', '1', '--late-repeats', '2'],
      {'x-collection': 4, 'x-update': 2}),
     ('lstm_onednn.py', ['--rounds', '1', '--steps', '200', '--length', '100'], {'x': 2}),
-    ('frame_cost.py', ['--steps', '200', '--repeats', '1', '--frame-steps', '100', '--runs', '1'], {'x': 4}),
+    ('frame_cost.py', ['--steps', '200', '--repeats', '1', '--frame-steps', '100', '--runs', '1'],
+     {'x': 4, 'x-training': 3}),
     ('throughput.py', ['--steps', '2000', '--common-steps', '300', '--long-steps', '2000', '--repeats', '1',
                        '--raw-steps', '2000'], {'x': 8}),
 ])
@@ -267,8 +270,8 @@ def test_each_benchmark_records_the_table_of_its_section(tmp_path, monkeypatch, 
         new = record.load(written)
         assert new['command'] == f"python benchmarks/{name} {' '.join(args)}" and len(new['rows']) == n_rows
         # the same table as the shipped record of the benchmark's section, row by row
-        section = {'few_cars.py': 'few_cars', 'lstm_onednn.py': 'lstm_onednn', 'frame_cost.py': 'frame_cost',
-                   'throughput.py': 'throughput',
+        section = {'few_cars.py': 'few_cars', 'lstm_onednn.py': 'lstm_onednn', 'throughput.py': 'throughput',
+                   'frame_cost.py': written.replace('x', 'frame_cost'),
                    'where_time_goes.py': written.replace('x', 'where_time_goes')}[name]
         monkeypatch.setattr(record, 'RESULTS', os.path.join(ROOT, 'benchmarks', 'results'))
         shipped = record.load(section)
@@ -295,3 +298,81 @@ def test_busy_machine_times_a_run_alone_and_beside_a_busy_process(tmp_path, monk
     assert ratio == f"{float(busy) / float(alone):.2f}x" or abs(float(ratio[:-1]) - float(busy) / float(alone)) < 0.02
     assert int(steps.replace(',', '')) >= 2000                  # the same run both times (checked there)
     assert list((tmp_path / 'run').iterdir()) == []
+
+
+def test_heldout_records_what_it_printed(tiny_model, tmp_path, monkeypatch):
+    import record
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+    out = run_benchmark('heldout.py', [str(tiny_model), '--episodes', '20', '--record', 'x'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    [[path, policy, env_id, starts, mean, std, success]] = record.load('x')['rows']
+    assert (path, policy, env_id, starts) == (str(tiny_model), 'PolicyNetwork', 'MountainCar-v0', '20')
+    assert f"greedy mean return {mean} +- {std} over 20 held-out starts, success {success}" in out.stdout
+
+
+def test_study_summary_reads_the_shipped_study_as_optuna_does(tmp_path, monkeypatch):
+    import optuna
+    import record
+    from plumbing.study import counted_trials, make_storage
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+    out = run_benchmark('study_summary.py', ['--record', 'x'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    figures = dict(record.load('x')['rows'])
+    study = optuna.load_study(study_name='reinforce', storage=make_storage(os.path.join(ROOT, 'model', 'study.log')))
+    trials = counted_trials(study)
+    assert figures['trials'] == str(len(trials))
+    assert figures['the best: trial'] == str(study.best_trial.number)
+    assert figures['the best: env steps to the first -110, mean over its seeds'] == f"{study.best_value:,.0f}"
+    complete, pruned, failed = (int(n) for n in figures['complete / pruned / failed'].split(' / '))
+    assert complete + pruned + failed == len(trials) and complete == sum(t.state.name == 'COMPLETE' for t in trials)
+
+
+def test_sigkill_records_its_counts(tmp_path, monkeypatch):
+    import record
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+    out = run_benchmark('sigkill.py', ['2', '--record', 'x'], tmp_path)
+    assert out.returncode == 0, out.stdout + out.stderr
+    [[kills, loaded, mid_write, removed, failed]] = record.load('x')['rows']
+    assert (kills, loaded, failed) == ('2', '2', '0') and int(removed) == int(mid_write) <= 2
+
+
+def test_first_threshold_until_checks_past_the_crossing_and_measures_the_held_one(tmp_path, monkeypatch):
+    import record
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+    args = ['SEEDS=0', '--until', '6000', '--every', '1000', '--episodes', '20', *TINY, 'TRAINING_EPISODES=100000']
+    out = run_benchmark('first_threshold.py', [*args, '--record', 'x'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    saved = record.load('x')
+    checks = saved['data']['checks']['REINFORCE']['0']
+    assert checks[-1][0] >= 6000 and all(b[0] > a[0] for a, b in zip(checks, checks[1:]))
+    seed, median = saved['rows']
+    assert seed[0] == '0' and median[0] == 'median' and seed[-1] == median[-1]   # one seed: its own median
+    import crossings
+    assert seed[2] == crossings.steps_text(crossings.first_held([tuple(c) for c in checks], -110), 6000)
+
+
+def test_first_threshold_pads_a_stopped_run_with_its_last_policy():
+    assert first_threshold.checks_to([{'env_steps': 10_004, 'heldout': -105.0}], 10_000, 40_000) == [
+        (10_004, -105.0), (20_004, -105.0), (30_004, -105.0), (40_004, -105.0)]
+
+
+def test_peers_merges_its_agents_into_a_record_of_the_same_conditions(tmp_path, monkeypatch):
+    import argparse
+    import record
+    import peers       # its agents' packages are imported only to train: this needs none of them
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path))
+    options = dict(seeds='0', action_repeat=8, train_time_limit=2000, every=10_000, min_steps=300_000,
+                   budget_scale=1.0, threads=1)
+    def rows(agent, first):
+        return [[agent, '0', first, '-', '-', '-', '-', '-'], [agent, 'median', first, '-', '-', '-', '-', '-']]
+    peers.save_merged('p', argparse.Namespace(algos='ppo', record='p', **options), rows('PPO', '1'), {'PPO': {}})
+    peers.save_merged('p', argparse.Namespace(algos='dqn', record='p', **options), rows('DQN', '2'), {'DQN': {}})
+    peers.save_merged('p', argparse.Namespace(algos='ppo', record='p', **options), rows('PPO', '3'), {'PPO': {}})
+    saved = record.load('p')
+    assert [row[:3] for row in saved['rows']] == [['DQN', '0', '2'], ['DQN', 'median', '2'],
+                                                  ['PPO', '0', '3'], ['PPO', 'median', '3']]
+    assert '--algos dqn,ppo ' in saved['command'] and '--action-repeat 8 --train-time-limit 2000' in saved['command']
+    # other conditions: a new table, not a mix
+    other = argparse.Namespace(algos='a2c', record='p', **{**options, 'action_repeat': 1})
+    peers.save_merged('p', other, rows('A2C', '4'), {'A2C': {}})
+    assert [row[0] for row in record.load('p')['rows']] == ['A2C', 'A2C']

@@ -1,0 +1,78 @@
+"""What a study found, read from its storage: its trials by state, its wall time, and the trials
+worth naming (the best, the flags as given, the trials queued by hand), each with its score.
+
+    python benchmarks/study_summary.py [STORAGE] [--study reinforce] [--record NAME]
+
+STORAGE is a journal file (default: the shipped model/study.log) or a database URL, as main.py's
+STORAGE flag. A trial's score is what Optimizer.objective returned: the mean over its training
+seeds of the env steps to the first greedy mean of -110 on the validation starts (a study of the
+greedy-mean objective, model/study-greedy-mean.log: a greedy mean return).
+"""
+import argparse
+import os
+import sys
+
+import optuna
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [HERE, os.path.join(HERE, '..')]
+import record  # noqa: E402
+from plumbing.study import counted_trials, make_storage  # noqa: E402
+
+
+def score(study, trial):
+    """The trial's score, said as what it is: a study of the greedy-mean objective maximizes a
+    return; this project's minimizes env steps."""
+    if study.direction == optuna.study.StudyDirection.MAXIMIZE:
+        return 'greedy mean return (the greedy-mean objective)', f"{trial.value:.2f}"
+    return 'env steps to the first -110, mean over its seeds', f"{trial.value:,.0f}"
+
+
+def trial_rows(study, label, trial):
+    """A named trial's rows: its score, and how many of its seeds stopped (and the last stop)."""
+    ends = trial.user_attrs.get('ends', [])
+    stopped = [end['env_steps'] for end in ends if end['stopped']]
+    what, value = score(study, trial)
+    rows = [[f"{label}: trial", str(trial.number)], [f"{label}: {what}", value]]
+    if ends:
+        rows.append([f"{label}: seeds stopped at a confirmed STOP_RETURN", f"{len(stopped)} of {len(ends)}"])
+    if stopped:
+        rows.append([f"{label}: the last of those stops, env steps", f"{max(stopped):,}"])
+    return rows
+
+
+def summary(study):
+    trials = counted_trials(study)
+    states = {state: sum(t.state.name == state for t in trials) for state in ('COMPLETE', 'PRUNED', 'FAIL')}
+    started = [t.datetime_start for t in trials if t.datetime_start]
+    ended = [t.datetime_complete for t in trials if t.datetime_complete]
+    rows = [['trials', str(len(trials))],
+            ['complete / pruned / failed', f"{states['COMPLETE']} / {states['PRUNED']} / {states['FAIL']}"],
+            ['minutes from the first start to the last end', f"{(max(ended) - min(started)).total_seconds() / 60:.0f}"]]
+    rows += trial_rows(study, 'the best', study.best_trial)
+    for trial in trials:
+        if trial.user_attrs.get('the flags as given') and trial.state.name == 'COMPLETE':
+            rows += trial_rows(study, 'the flags as given', trial)
+    hand = [str(t.number) for t in trials if t.user_attrs.get('tried by hand')]
+    rows.append(['trials queued by hand', ', '.join(hand) or 'none'])
+    return rows
+
+
+def main_benchmark(argv):
+    parser = argparse.ArgumentParser()
+    parser.add_argument('storage', nargs='?', default=os.path.join(HERE, '..', 'model', 'study.log'))
+    parser.add_argument('--study', default='reinforce', help="the study's name in STORAGE")
+    parser.add_argument('--record', metavar='NAME', help='write the table to benchmarks/results/NAME.json')
+    args = parser.parse_args(argv)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.load_study(study_name=args.study, storage=make_storage(args.storage))
+    rows = summary(study)
+    for what, value in rows:
+        print(f"{what}: {value}")
+    if args.record:
+        record.save(args.record, record.command('study_summary.py', argv), ['what', 'value'], rows)
+        print(f"recorded in benchmarks/results/{args.record}.json")
+
+
+if __name__ == '__main__':
+    main_benchmark(sys.argv[1:])
