@@ -1,7 +1,7 @@
 """What each addition to the article's algorithm does: the default run with one change undone.
 
     python benchmarks/ablations.py [SEEDS=0] [ROWS=0,1,...] [--heldout 1000] [--raw-steps 200000]
-                                   [--record NAME] [NAME=value ...]
+                                   [--medians] [--record NAME] [NAME=value ...]
 
 Every row is main.py's default configuration with the flags shown, on the same budget
 (MAX_ENV_STEPS=6M, MAX_TRAIN_SECONDS=300, unless overridden). NAME=value arguments apply to
@@ -9,12 +9,20 @@ every row, except where the row sets that flag itself. It reports the env steps 
 a periodic evaluation first met -110, where the run stopped, and the greedy mean return of
 the final model over 1,000 held-out starts (see time_to_solve.py), and the raw env's step rate
 measured before each row and after the last.
+
+--medians (with SEEDS=0,1,2,3,4, say) measures what a change does over seeds, not to one run:
+for each row and seed, the first held-out -110 (first_threshold.py's run of the same flags) and
+the run to its stop (time_to_solve.py's), and a row per change of the medians and ranges over
+the seeds of the first held-out -110, the stop and the held-out mean. No seconds: its figures
+are env steps and returns, which the machine's load does not change.
 """
+import math
 import os
 import statistics
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import first_threshold  # noqa: E402
 import record  # noqa: E402
 from time_to_solve import int_list_arg, main, measure_options, raw_steps_per_second, solve_one  # noqa: E402
 
@@ -77,6 +85,8 @@ VARIANTS = [
     ('flags set by hand, acting at every step', HAND_SET),
     ('the first flags that learned (no bootstrap, guard or averaging)', HAND_SET_BARE),
     ("gymnasium's envs stepped one by one, not the vector env", ['VECTOR_ENV=False']),
+    ("the published agents' conditions: an action every env step, 200-step training episodes",
+     ['ACTION_REPEAT=1', 'TRAIN_TIME_LIMIT=200']),
 ]
 
 
@@ -94,12 +104,60 @@ def row_line(name, flags, r):
     return '| ' + ' | '.join(row_cells(name, flags, r)) + ' |'
 
 
+MEDIAN_COLUMNS = ['change', 'flags', 'seeds', 'first held-out -110: median (range)',
+                  'the stop: median (range)', 'held out: median (range)']
+
+
+def median_range(values, fmt):
+    """'median (lowest .. highest)' of the values, a None (never) counted as later than any."""
+    numbers = sorted(math.inf if v is None else v for v in values)
+
+    def shown(v):
+        return 'never' if v == math.inf else fmt(v)
+    return f"{shown(statistics.median(numbers))} ({shown(numbers[0])} .. {shown(numbers[-1])})"
+
+
+def median_cells(name, flags, runs):
+    """The row of a change over its seeds' runs (each a dict: first, steps, stopped, heldout_mean)."""
+    def millions(v):
+        return f"{v / 1e6:.2f}M"
+    return [name, ' '.join(flags) or '-', str(len(runs)),
+            median_range([r['first'] for r in runs], millions),
+            median_range([r['steps'] if r['stopped'] else None for r in runs], millions),
+            median_range([r['heldout_mean'] for r in runs], lambda v: f"{v:.1f}")]
+
+
+def medians_benchmark(command, options, chosen, seeds, extra):
+    """--medians: each chosen row on every seed; a row of medians per change."""
+    rows = []
+    for name, flags in (VARIANTS[i] for i in chosen):
+        runs = []
+        for seed in seeds:
+            flags_here = [*BUDGET, *extra, *flags]     # the row's own flags last: they win
+            scores = first_threshold.first_crossing(seed, 10_000, options.heldout, flags_here)
+            crossed = scores[-1]['heldout'] >= -110
+            runs.append({**solve_one(seed, flags_here, options.heldout),
+                         'first': scores[-1]['env_steps'] if crossed else None})
+            print(f"{name}, SEED={seed}: first held-out -110 {runs[-1]['first']}, stop "
+                  f"{runs[-1]['steps'] if runs[-1]['stopped'] else 'none'}, held out "
+                  f"{runs[-1]['heldout_mean']:.2f}", flush=True)
+        rows.append(median_cells(name, flags, runs))
+        print('| ' + ' | '.join(rows[-1]) + ' |', flush=True)
+    if options.record:
+        record.save(options.record, command, MEDIAN_COLUMNS, rows)
+        print(f"recorded in benchmarks/results/{options.record}.json")
+
+
 def main_benchmark(argv):
     command = record.command('ablations.py', argv)
+    medians = '--medians' in argv
+    argv = [arg for arg in argv if arg != '--medians']
     # ROWS=0,3,...: some of the variants, by their place in VARIANTS
     options, argv = measure_options(argv)
     chosen, argv = int_list_arg(argv, 'ROWS', range(len(VARIANTS)))
     seeds, extra = int_list_arg(argv, 'SEEDS', [0])
+    if medians:
+        return medians_benchmark(command, options, chosen, seeds, extra)
     rows, raw_rates = [], []
     for name, flags in (VARIANTS[i] for i in chosen):
         for seed in seeds:

@@ -8,6 +8,7 @@ every 10,000 env steps or so (at the first update after each multiple), in order
   records a policy swinging about the threshold;
 - the held-out mean at 50k, 100k, 200k env steps (mean_at): the first check at or past each.
 """
+import math
 import statistics
 
 HELD_CHECKS = 5
@@ -43,19 +44,26 @@ def score_text(score):
     return '-' if score is None else f"{score:.2f}"
 
 
-def median_text(values, fmt):
-    """The median of the values that are not None, formatted, with 'N of M' where some are None
-    (a seed that never crossed has no env steps to take a median of); 'none' where all are."""
+def median_steps(values):
+    """The median of crossings' env steps, a None (never crossed) counted as later than any: 'none'
+    where the median itself never crossed; 'N of M' said where some seeds never did."""
+    numbers = sorted(math.inf if v is None else v for v in values)
+    median = statistics.median(numbers)
+    crossed = sum(v is not None for v in values)
+    shown = 'none' if median == math.inf else f"{median:,.0f}"
+    return shown + ('' if crossed == len(values) else f" ({crossed} of {len(values)})")
+
+
+def median_score(values):
+    """The median of the scores there are ('-' where no run reached that check)."""
     present = [v for v in values if v is not None]
-    if not present:
-        return 'none'
-    return fmt(statistics.median(present)) + ('' if len(present) == len(values) else f" ({len(present)} of {len(values)})")
+    return f"{statistics.median(present):.2f}" if present else '-'
 
 
 def median_row(runs, threshold, means_at=MEANS_AT):
     """Over the runs (each its list of checks): the medians of the first crossing, of the first
     held crossing and of the mean at each of means_at, as a table shows them."""
     runs = list(runs)
-    return [median_text([first_crossing(c, threshold) for c in runs], lambda v: f"{v:,.0f}"),
-            median_text([first_held(c, threshold) for c in runs], lambda v: f"{v:,.0f}"),
-            *(median_text([mean_at(c, s) for c in runs], lambda v: f"{v:.2f}") for s in means_at)]
+    return [median_steps([first_crossing(c, threshold) for c in runs]),
+            median_steps([first_held(c, threshold) for c in runs]),
+            *(median_score([mean_at(c, s) for c in runs]) for s in means_at)]

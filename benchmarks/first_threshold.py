@@ -59,8 +59,8 @@ def held_out_trainer(episodes, scores, first_start, until=None):
         def score_held_out(self, record):
             threshold = main.reward_threshold(self.config['ENV_ID'])
             # given up below the threshold, as the run's own evaluations are (EVAL_GIVE_UP): the
-            # same verdict, sooner
-            give_up = threshold if self.config['EVAL_GIVE_UP'] else None
+            # same verdict, sooner; with until, every check is a whole mean (a measure of its own)
+            give_up = threshold if self.config['EVAL_GIVE_UP'] and until is None else None
             score = main.evaluate_policy(self.average_policy, self.config['ENV_ID'], episodes,
                                          first_start, self.device, pass_mark=give_up, vector=True)
             scores.append({'env_steps': record['env_steps'], 'validation': record['mean'],

@@ -2,10 +2,10 @@
 stop sooner? After its first evaluation at -110, a default run spends several times as long again
 waiting for a confirmed -100.
 
-    python benchmarks/late_phase.py VARIANT [SEEDS=0,1,2,3,4] [NAME=value ...]
+    python benchmarks/late_phase.py VARIANT [SEEDS=0,1,2,3,4] [--record NAME] [NAME=value ...]
 
 VARIANT is one of VARIANTS below. Each run is main.py's, as in time_to_solve.py (whose table
-this prints), until its first periodic evaluation at or above the env's threshold; from there
+this prints, and with --record NAME writes), until its first periodic evaluation at or above the env's threshold; from there
 on the variant's change applies. None of them is a flag of main.py (benchmarks/README.md,
 late_phase).
 """
@@ -56,4 +56,4 @@ if __name__ == '__main__':
         sys.exit(f"usage: python benchmarks/late_phase.py VARIANT [SEEDS=...] [NAME=value ...]; "
                  f"VARIANT is one of {', '.join(VARIANTS)}")
     main.REINFORCE = late_phase_trainer(VARIANTS[sys.argv[1]])   # build_trainer makes this one
-    main_benchmark(sys.argv[2:])
+    main_benchmark(sys.argv[2:], script=f'late_phase.py {sys.argv[1]}')

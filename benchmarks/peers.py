@@ -151,7 +151,7 @@ def agent_rows(label, runs, budget):
                      *(crossings.score_text(crossings.mean_at(checks, s)) for s in crossings.MEANS_AT),
                      f"{final:.2f}"])
     medians = crossings.median_row((checks for checks, _ in runs.values()), THRESHOLD)
-    final = crossings.median_text([final for _, final in runs.values()], lambda v: f"{v:.2f}")
+    final = crossings.median_score([final for _, final in runs.values()])
     return rows + [[label, 'median', *medians, final]]
 
 
@@ -178,18 +178,17 @@ def main_benchmark(argv):
     print(f"each action held {args.action_repeat} env steps, training episodes cut at "
           f"{args.train_time_limit:,}; held-out checks every {args.every:,} env steps")
     print('| ' + ' | '.join(COLUMNS) + ' |', flush=True)
-    rows, data = [], {}
     for name in args.algos.split(','):
         budget = int(max(ZOO[name]['n_timesteps'], args.min_steps) * args.budget_scale)
         runs = {}
         for seed in seeds:
             runs[seed] = run_one(name, seed, args.every, budget, args.action_repeat, args.train_time_limit)
             print('| ' + ' | '.join(agent_rows(name.upper(), {seed: runs[seed]}, budget)[0]) + ' |', flush=True)
-        rows += agent_rows(name.upper(), runs, budget)
-        print('| ' + ' | '.join(rows[-1]) + ' |', flush=True)
-        data[name.upper()] = {str(seed): checks for seed, (checks, _) in runs.items()}
+            if args.record:      # after every seed: a run stopped later keeps the seeds it finished
+                save_merged(args.record, args, agent_rows(name.upper(), runs, budget),
+                            {name.upper(): {str(s): checks for s, (checks, _) in runs.items()}})
+        print('| ' + ' | '.join(agent_rows(name.upper(), runs, budget)[-1]) + ' |', flush=True)
     if args.record:
-        save_merged(args.record, args, rows, data)
         print(f"recorded in benchmarks/results/{args.record}.json")
 
 

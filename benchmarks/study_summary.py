@@ -41,12 +41,22 @@ def trial_rows(study, label, trial):
     return rows
 
 
+def env_steps(trial):
+    """The env steps a trial trained for, all its seeds together: where its seeds ended, or for
+    a trial stopped sooner (pruned), the last step it reported (its steps count on across seeds)."""
+    ends = trial.user_attrs.get('ends')
+    if ends:
+        return sum(end['env_steps'] for end in ends)
+    return max(trial.intermediate_values, default=0)
+
+
 def summary(study):
     trials = counted_trials(study)
     states = {state: sum(t.state.name == state for t in trials) for state in ('COMPLETE', 'PRUNED', 'FAIL')}
     started = [t.datetime_start for t in trials if t.datetime_start]
     ended = [t.datetime_complete for t in trials if t.datetime_complete]
     rows = [['trials', str(len(trials))],
+            ['env steps of training, every trial together (the tuning budget)', f"{sum(map(env_steps, trials)):,}"],
             ['complete / pruned / failed', f"{states['COMPLETE']} / {states['PRUNED']} / {states['FAIL']}"],
             ['minutes from the first start to the last end', f"{(max(ended) - min(started)).total_seconds() / 60:.0f}"]]
     rows += trial_rows(study, 'the best', study.best_trial)

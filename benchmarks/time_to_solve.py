@@ -46,6 +46,7 @@ def solve_one(seed, extra, heldout_episodes=HELDOUT_EPISODES, first_start=HELDOU
     return {'seed': seed,
             'first_steps': first and first['env_steps'], 'first_seconds': first and first['seconds'],
             'steps': summary['env_steps'], 'seconds': summary['train_seconds'],
+            'stopped': bool(summary['history'] and summary['history'][-1]['solved']),   # not a budget
             'heldout_mean': heldout['mean'], 'heldout_success': heldout['success']}
 
 
@@ -99,8 +100,8 @@ def raw_steps_per_second(steps=RAW_STEPS):
     return run['steps'] / run['seconds']
 
 
-def main_benchmark(argv):
-    command = record.command('time_to_solve.py', argv)
+def main_benchmark(argv, script='time_to_solve.py'):
+    command = record.command(script, argv)
     options, argv = measure_options(argv)
     seeds, extra = int_list_arg(argv, 'SEEDS', [0, 1, 2, 3, 4])
     rows, raw_rates = [], []

@@ -340,8 +340,15 @@ def test_first_threshold_until_checks_past_the_crossing_and_measures_the_held_on
     import record
     monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
     args = ['SEEDS=0', '--until', '6000', '--every', '1000', '--episodes', '20', *TINY, 'TRAINING_EPISODES=100000']
+    marks, evaluate = [], main.evaluate_policy
+    def evaluate_policy(policy, env_id, n_episodes, *args, **kwargs):
+        if n_episodes == 20:                       # a held-out check, not the run's own evaluation
+            marks.append(kwargs.get('pass_mark'))
+        return evaluate(policy, env_id, n_episodes, *args, **kwargs)
+    monkeypatch.setattr(main, 'evaluate_policy', evaluate_policy)
     out = run_benchmark('first_threshold.py', [*args, '--record', 'x'], tmp_path)
     assert out.returncode == 0, out.stderr
+    assert marks and set(marks) == {None}     # every check a whole mean: none given up at a bound
     saved = record.load('x')
     checks = saved['data']['checks']['REINFORCE']['0']
     assert checks[-1][0] >= 6000 and all(b[0] > a[0] for a, b in zip(checks, checks[1:]))
@@ -376,3 +383,30 @@ def test_peers_merges_its_agents_into_a_record_of_the_same_conditions(tmp_path, 
     other = argparse.Namespace(algos='a2c', record='p', **{**options, 'action_repeat': 1})
     peers.save_merged('p', other, rows('A2C', '4'), {'A2C': {}})
     assert [row[0] for row in record.load('p')['rows']] == ['A2C', 'A2C']
+
+
+def test_late_phase_records_its_table_under_its_own_command(tmp_path, monkeypatch):
+    import record
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+    args = ['SEEDS=0', '--heldout', '20', '--raw-steps', '2000', *TINY, 'TRAINING_EPISODES=100000',
+            'MAX_ENV_STEPS=4000']
+    out = run_benchmark('late_phase.py', ['lr2', *args, '--record', 'x'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    saved = record.load('x')
+    assert saved['command'].startswith('python benchmarks/late_phase.py lr2 SEEDS=0 ')
+    assert [row[0] for row in saved['rows']] == ['0', 'median']
+
+
+def test_ablations_medians_are_over_the_seeds_with_never_later_than_any(tmp_path, monkeypatch):
+    import ablations
+    import record
+    assert ablations.median_range([3e5, None, 1e5], lambda v: f"{v:,.0f}") == '300,000 (100,000 .. never)'
+    assert ablations.median_range([None, None, 1e5], lambda v: f"{v:,.0f}") == 'never (100,000 .. never)'
+    assert ablations.median_range([-99.0, -101.0], lambda v: f"{v:.1f}") == '-100.0 (-101.0 .. -99.0)'
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+    out = run_benchmark('ablations.py', ['ROWS=4', 'SEEDS=0,1', '--medians', '--heldout', '20', *TINY,
+                                         'TRAINING_EPISODES=100000', 'MAX_ENV_STEPS=3000', '--record', 'x'], tmp_path)
+    assert out.returncode == 0, out.stderr
+    [row] = record.load('x')['rows']
+    assert row[:3] == ['no entropy bonus', 'ENTROPY_COEF=0', '2'] and row[4] == 'never (never .. never)'
+    assert len(re.findall(r'^no entropy bonus, SEED=\d: ', out.stdout, re.MULTILINE)) == 2

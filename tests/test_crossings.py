@@ -57,12 +57,17 @@ def test_the_mean_at_some_env_steps_is_the_first_check_at_or_past_them(scores, e
 
 
 @given(st.lists(SCORES, min_size=1, max_size=6))
-def test_the_median_row_is_the_median_over_the_runs_that_have_one(runs):
+def test_the_median_crossing_counts_a_run_that_never_crossed_as_later_than_any(runs):
     runs = [as_checks(scores) for scores in runs]
     row = crossings.median_row(runs, THRESHOLD)
-    firsts = [f for f in (crossings.first_crossing(c, THRESHOLD) for c in runs) if f is not None]
-    expected = 'none' if not firsts else f"{statistics.median(firsts):,.0f}" + (
-        '' if len(firsts) == len(runs) else f" ({len(firsts)} of {len(runs)})")
+    firsts = [crossings.first_crossing(c, THRESHOLD) for c in runs]
+    crossed = sorted(f for f in firsts if f is not None)
+    # the median of the crossings padded with nevers at the end, taken by hand
+    padded = crossed + [None] * (len(runs) - len(crossed))
+    middle = padded[(len(runs) - 1) // 2:len(runs) // 2 + 1]
+    expected = 'none' if None in middle else f"{sum(middle) / len(middle):,.0f}"
+    if len(crossed) < len(runs):
+        expected += f" ({len(crossed)} of {len(runs)})"
     assert row[0] == expected and len(row) == 2 + len(crossings.MEANS_AT)
 
 
