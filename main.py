@@ -743,7 +743,7 @@ class Optimizer:
     # (low, high): drawn on a log scale; a list: the values to try. Every default lies inside.
     SEARCH_SPACE = {
         'LEARNING_RATE': (3e-4, 1e-2),         # above 1e-2 the policy diverges
-        'GAMMA': (0.99, 0.999),                # below 0.99 it sees ~100 steps ahead, the task's length
+        'GAMMA': (0.99, 0.999),                # the article's 0.99 sees ~1/(1-gamma) = 100 steps ahead
         'VALUE_LEARNING_RATE': (3e-4, 3e-2), 'ENTROPY_COEF': (1e-3, 5e-2), 'POLICY_AVERAGE': (0.01, 1.0),
         'NUM_ENVS': [1, 2, 4, 8, 16], 'EPISODES_PER_UPDATE': [1, 2, 4, 8],
         'UPDATE_STEPS': [128, 256, 512, 1024, 2048], 'TRAIN_TIME_LIMIT': [1000, 2000, 5000, 10000],
@@ -840,9 +840,9 @@ def make_training_envs(config):
     replaces the 200-step limit in training only: in 200 steps a random policy almost never
     reaches the flag, so every return is -200. The env checker stays on in evaluations only.
     VECTOR_ENV=True steps MountainCarVector (plumbing/envs.py): gymnasium's own equations for each
-    car, v <- clip(v + (a-1) force - cos(3p) gravity), p <- clip(p + v) (car_step_one), held for
-    ACTION_REPEAT steps as ActionRepeat holds an action: gymnasium's numbers to the bit, without its
-    wrappers' Python calls (tests/test_envs.py; benchmarks/README.md: throughput)."""
+    car, v <- clip(v + (a-1) force - cos(3p) gravity), p <- clip(p + v), v <- 0 at the left wall
+    (car_step_one), held for ACTION_REPEAT steps as ActionRepeat holds an action: gymnasium's
+    numbers to the bit, without its wrappers' Python calls (tests/test_envs.py; benchmarks/README.md)."""
     limit = config['TRAIN_TIME_LIMIT']
     return make_envs(config['NUM_ENVS'], make_env, config['ENV_ID'], frames=config['POLICY'] == 'cnn',
                      action_repeat=config['ACTION_REPEAT'], vector=config['VECTOR_ENV'],

@@ -101,7 +101,7 @@ def main_benchmark(argv):
     args.where = 'held-out' if args.starts == HELDOUT_SEED else f"from seed {args.starts:,}"
     if args.until:
         return held_benchmark(argv, seeds, args, extra, threshold)
-    print(f"seed | env steps to the first held-out mean >= {threshold:g} ({args.episodes} starts "
+    print(f"seed | env steps to the first {args.where} mean >= {threshold:g} ({args.episodes} starts "
           f"from seed {args.starts:,}, "
           f"checked every {args.every:,}) | held-out mean there +- standard error | "
           f"the run's own evaluation there | the run's first evaluation >= {threshold:g}, if sooner")
@@ -117,7 +117,7 @@ def main_benchmark(argv):
                       f"{last['standard_error']:.2f}", f"{last['validation']:.1f}", lucky]
                      if reached else [str(seed), 'never', '-', '-', lucky])
         print(' | '.join(cells[-1]))
-    print(f"env steps to the first held-out {threshold:g}: {describe(firsts, lambda v: f'{v:,.0f}')}; "
+    print(f"env steps to the first {args.where} {threshold:g}: {describe(firsts, lambda v: f'{v:,.0f}')}; "
           f"reached on {sum(f is not None for f in firsts)} of {len(seeds)} seeds")
     if args.record:
         crossed = [f for f in firsts if f is not None]

@@ -111,11 +111,6 @@ def main_():
             ['a step of the frames env (render, gray, 8x smaller, 2 stacked)', f"{frames:,.1f}"],
             ['a step of `MountainCarFrames` (physics, a lookup in the table, the stack), per car of 8',
              f"{table:,.1f} ({frames / table:.0f}x less)"]])
-        record.save(f'{args.record}-training', record.command('frame_cost.py', sys.argv[1:]),
-                    ['CNN training', f'env steps a second (median of {args.repeats})'], [
-            ['rendered frames (VECTOR_ENV=False)', f"{old:,.0f}"],
-            ['the frame table (VECTOR_ENV=True)', f"{new:,.0f} ({new / old:.1f}x)"],
-            ['the table drawn, once a process (seconds)', f"{built:.1f}"]])
 
 
 if __name__ == '__main__':

@@ -255,8 +255,7 @@ def test_a_benchmark_records_its_table_and_report_renders_it(tmp_path, monkeypat
     ('where_time_goes.py', ['--rounds', '1', '--steps', '400', '--batch', '1', '--late-repeats', '2'],
      {'x-collection': 4, 'x-update': 2}),
     ('lstm_onednn.py', ['--rounds', '1', '--steps', '200', '--length', '100'], {'x': 2}),
-    ('frame_cost.py', ['--steps', '200', '--repeats', '1', '--frame-steps', '100', '--runs', '1'],
-     {'x': 4, 'x-training': 3}),
+    ('frame_cost.py', ['--steps', '200', '--repeats', '1', '--frame-steps', '100', '--runs', '1'], {'x': 4}),
     ('throughput.py', ['--steps', '2000', '--common-steps', '300', '--long-steps', '2000', '--repeats', '1',
                        '--raw-steps', '2000'], {'x': 8}),
 ])
@@ -271,7 +270,7 @@ def test_each_benchmark_records_the_table_of_its_section(tmp_path, monkeypatch, 
         assert new['command'] == f"python benchmarks/{name} {' '.join(args)}" and len(new['rows']) == n_rows
         # the same table as the shipped record of the benchmark's section, row by row
         section = {'few_cars.py': 'few_cars', 'lstm_onednn.py': 'lstm_onednn', 'throughput.py': 'throughput',
-                   'frame_cost.py': written.replace('x', 'frame_cost'),
+                   'frame_cost.py': 'frame_cost',
                    'where_time_goes.py': written.replace('x', 'where_time_goes')}[name]
         monkeypatch.setattr(record, 'RESULTS', os.path.join(ROOT, 'benchmarks', 'results'))
         shipped = record.load(section)
