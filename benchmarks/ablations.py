@@ -128,24 +128,55 @@ def median_cells(name, flags, runs):
 
 
 def medians_benchmark(command, options, chosen, seeds, extra):
-    """--medians: each chosen row on every seed; a row of medians per change."""
-    rows = []
+    """--medians: each chosen row on every seed; a row of medians per change. With --record, the
+    record is written after every run, and a run it already holds (the same seeds and flags) is
+    not run again: a measurement stopped part-way goes on where it stopped."""
+    done = recorded_runs(options.record, seeds, extra)
     for name, flags in (VARIANTS[i] for i in chosen):
-        runs = []
+        runs = done.setdefault(name, {})
         for seed in seeds:
-            flags_here = [*BUDGET, *extra, *flags]     # the row's own flags last: they win
-            scores = first_threshold.first_crossing(seed, 10_000, options.heldout, flags_here)
-            crossed = scores[-1]['heldout'] >= -110
-            runs.append({**solve_one(seed, flags_here, options.heldout),
-                         'first': scores[-1]['env_steps'] if crossed else None})
-            print(f"{name}, SEED={seed}: first held-out -110 {runs[-1]['first']}, stop "
-                  f"{runs[-1]['steps'] if runs[-1]['stopped'] else 'none'}, held out "
-                  f"{runs[-1]['heldout_mean']:.2f}", flush=True)
-        rows.append(median_cells(name, flags, runs))
-        print('| ' + ' | '.join(rows[-1]) + ' |', flush=True)
+            if str(seed) not in runs:
+                runs[str(seed)] = medians_run(seed, [*BUDGET, *extra, *flags], options.heldout)
+                if options.record:
+                    save_medians(options.record, command, seeds, extra, done)
+            run = runs[str(seed)]
+            print(f"{name}, SEED={seed}: first held-out -110 {run['first']}, stop "
+                  f"{run['steps'] if run['stopped'] else 'none'}, held out "
+                  f"{run['heldout_mean']:.2f}", flush=True)
+        print('| ' + ' | '.join(median_cells(name, flags, list(runs.values()))) + ' |', flush=True)
     if options.record:
-        record.save(options.record, command, MEDIAN_COLUMNS, rows)
         print(f"recorded in benchmarks/results/{options.record}.json")
+
+
+def medians_run(seed, flags, heldout):
+    """One seed of a change (its own flags last: they win): the first held-out -110, and the
+    stop and held-out mean of its run to the stop."""
+    scores = first_threshold.first_crossing(seed, 10_000, heldout, flags)
+    crossed = scores[-1]['heldout'] >= -110
+    run = solve_one(seed, flags, heldout)
+    return {'first': scores[-1]['env_steps'] if crossed else None, 'steps': run['steps'],
+            'stopped': run['stopped'], 'heldout_mean': run['heldout_mean']}
+
+
+def recorded_runs(name, seeds, extra):
+    """{change: {seed: run}} of the record NAME where it was measured on these seeds and flags."""
+    try:
+        old = record.load(name) if name else None
+    except FileNotFoundError:
+        return {}
+    if not old or old.get('data', {}).get('options') != {'seeds': seeds, 'flags': extra}:
+        return {}
+    return old['data']['runs']
+
+
+def save_medians(name, command, seeds, extra, runs):
+    """The record of every change measured so far, in VARIANTS' order; its command names them all."""
+    measured = [i for i, (change, _) in enumerate(VARIANTS) if change in runs]
+    rows = [median_cells(*VARIANTS[i], list(runs[VARIANTS[i][0]].values())) for i in measured]
+    command = ' '.join([*(arg for arg in command.split() if not arg.startswith('ROWS=')),
+                        'ROWS=' + ','.join(map(str, measured))])
+    record.save(name, command, MEDIAN_COLUMNS, rows,
+                data={'options': {'seeds': seeds, 'flags': extra}, 'runs': runs})
 
 
 def main_benchmark(argv):

@@ -25,7 +25,8 @@ observations as the agent saw them in training (VecNormalize's, where the zoo no
 For each agent and seed, the three measures of crossings.py: the first held-out -110, the first
 held -110 (it and the next five checks at -110 or better), and the held-out mean at 50k, 100k
 and 200k env steps; and the held-out mean at the end of its budget. --record NAME writes the
-table and every check (benchmarks/peers_picture.py draws them). Its packages are in a venv of
+table and every check (benchmarks/peers_picture.py draws them), after every seed; run again, it
+measures only the seeds the record does not hold under the same options. Its packages are in a venv of
 its own, never the project's: the tests do not need them. --budget-scale shrinks every budget (a
 quick check); --threads sets PyTorch's threads (1: one run per core, two runs side by side).
 """
@@ -180,9 +181,10 @@ def main_benchmark(argv):
     print('| ' + ' | '.join(COLUMNS) + ' |', flush=True)
     for name in args.algos.split(','):
         budget = int(max(ZOO[name]['n_timesteps'], args.min_steps) * args.budget_scale)
-        runs = {}
+        runs = recorded_runs(args, name.upper(), seeds)
         for seed in seeds:
-            runs[seed] = run_one(name, seed, args.every, budget, args.action_repeat, args.train_time_limit)
+            if seed not in runs:
+                runs[seed] = run_one(name, seed, args.every, budget, args.action_repeat, args.train_time_limit)
             print('| ' + ' | '.join(agent_rows(name.upper(), {seed: runs[seed]}, budget)[0]) + ' |', flush=True)
             if args.record:      # after every seed: a run stopped later keeps the seeds it finished
                 save_merged(args.record, args, agent_rows(name.upper(), runs, budget),
@@ -192,11 +194,30 @@ def main_benchmark(argv):
         print(f"recorded in benchmarks/results/{args.record}.json")
 
 
+def recorded_options(args):
+    return {k: v for k, v in vars(args).items() if k not in ('algos', 'threads', 'record')}
+
+
+def recorded_runs(args, label, seeds):
+    """The seeds of this agent that record --record already holds under the same options: a run
+    stopped part-way goes on from the seeds it finished, and measures each seed once."""
+    try:
+        old = record.load(args.record) if args.record else None
+    except FileNotFoundError:
+        return {}
+    if not old or old['data']['options'] != recorded_options(args):
+        return {}
+    finals = {row[1]: float(row[-1]) for row in old['rows'] if row[0] == label and row[1] != 'median'}
+    checks = old['data']['checks'].get(label, {})
+    return {seed: ([tuple(c) for c in checks[str(seed)]], finals[str(seed)])
+            for seed in seeds if str(seed) in checks}
+
+
 def save_merged(name, args, rows, checks):
     """Writes record NAME with these agents' rows; where NAME holds other agents measured with
     the same options (conditions, seeds, budgets), their rows stay, so that agents can run apart,
     one process per core, into one table. Its command then names every agent in it."""
-    options = {k: v for k, v in vars(args).items() if k not in ('algos', 'threads', 'record')}
+    options = recorded_options(args)
     with open(os.path.join(record.RESULTS, f'.{name}.lock'), 'w') as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)          # two processes ending together write one by one
         try:

@@ -403,9 +403,25 @@ def test_ablations_medians_are_over_the_seeds_with_never_later_than_any(tmp_path
     assert ablations.median_range([None, None, 1e5], lambda v: f"{v:,.0f}") == 'never (100,000 .. never)'
     assert ablations.median_range([-99.0, -101.0], lambda v: f"{v:.1f}") == '-100.0 (-101.0 .. -99.0)'
     monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
-    out = run_benchmark('ablations.py', ['ROWS=4', 'SEEDS=0,1', '--medians', '--heldout', '20', *TINY,
-                                         'TRAINING_EPISODES=100000', 'MAX_ENV_STEPS=3000', '--record', 'x'], tmp_path)
+    args = ['ROWS=4', 'SEEDS=0,1', '--medians', '--heldout', '20', *TINY, 'TRAINING_EPISODES=100000',
+            'MAX_ENV_STEPS=3000', '--record', 'x']
+    out = run_benchmark('ablations.py', args, tmp_path)
     assert out.returncode == 0, out.stderr
     [row] = record.load('x')['rows']
     assert row[:3] == ['no entropy bonus', 'ENTROPY_COEF=0', '2'] and row[4] == 'never (never .. never)'
     assert len(re.findall(r'^no entropy bonus, SEED=\d: ', out.stdout, re.MULTILINE)) == 2
+    # run again, it goes on from the record: every run it holds is not run again
+    import first_threshold
+    monkeypatch.setattr(first_threshold, 'first_crossing', lambda *a: pytest.fail('a recorded run ran again'))
+    again = run_benchmark('ablations.py', args, tmp_path)
+    assert again.returncode == 0, again.stderr
+    measured = ('no entropy bonus, SEED=', '| no entropy bonus |', 'recorded in')
+    assert record.load('x')['rows'] == [row]
+    assert again.stdout.splitlines() == [line for line in out.stdout.splitlines() if line.startswith(measured)]
+
+
+def test_peers_help_names_both_conditions_and_every_agent(tmp_path):
+    out = run_benchmark('peers.py', ['--help'], tmp_path)     # argparse: no agent package needed
+    assert out.returncode == 0
+    for word in ('--action-repeat', '--train-time-limit', 'dqn', 'qrdqn', 'trpo', 'ppo', 'a2c'):
+        assert word in out.stdout
