@@ -601,7 +601,7 @@ class REINFORCE:
     def update_policy(self, episodes):
         """One gradient step of the policy, and VALUE_UPDATES of the baseline, on a batch of episodes."""
         config = self.config
-        # REINFORCE: the batch laid end to end, and G_t for every step (3.2). ADDED: G_T = V(s_T) at a cut
+        # REINFORCE: the batch end to end, G_t for every step (3.2). ADDED: G_T = V(s_T) * RETURN_SCALE at a cut
         observations = torch.from_numpy(np.concatenate([e.observations for e in episodes]))
         actions = torch.from_numpy(np.concatenate([e.actions for e in episodes]))
         ends = final_values(episodes, self.value_network, config, self.device)      # G_T
