@@ -104,17 +104,17 @@ def row_line(name, flags, r):
     return '| ' + ' | '.join(row_cells(name, flags, r)) + ' |'
 
 
-MEDIAN_COLUMNS = ['change', 'flags', 'seeds', 'first held-out -110: median (range)',
-                  'the stop: median (range)', 'held out: median (range)']
+MEDIAN_COLUMNS = ['change', 'flags', 'seeds', 'first held-out -110: median', 'range',
+                  'the stop: median', 'range', 'held out: median', 'range']
 
 
 def median_range(values, fmt):
-    """'median (lowest .. highest)' of the values, a None (never) counted as later than any."""
+    """['median', 'lowest .. highest'] of the values, a None (never) counted as later than any."""
     numbers = sorted(math.inf if v is None else v for v in values)
 
     def shown(v):
         return 'never' if v == math.inf else fmt(v)
-    return f"{shown(statistics.median(numbers))} ({shown(numbers[0])} .. {shown(numbers[-1])})"
+    return [shown(statistics.median(numbers)), f"{shown(numbers[0])} .. {shown(numbers[-1])}"]
 
 
 def median_cells(name, flags, runs):
@@ -122,9 +122,9 @@ def median_cells(name, flags, runs):
     def millions(v):
         return f"{v / 1e6:.2f}M"
     return [name, ' '.join(flags) or '-', str(len(runs)),
-            median_range([r['first'] for r in runs], millions),
-            median_range([r['steps'] if r['stopped'] else None for r in runs], millions),
-            median_range([r['heldout_mean'] for r in runs], lambda v: f"{v:.1f}")]
+            *median_range([r['first'] for r in runs], millions),
+            *median_range([r['steps'] if r['stopped'] else None for r in runs], millions),
+            *median_range([r['heldout_mean'] for r in runs], lambda v: f"{v:.1f}")]
 
 
 def medians_benchmark(command, options, chosen, seeds, extra):
@@ -144,7 +144,8 @@ def medians_benchmark(command, options, chosen, seeds, extra):
                   f"{run['steps'] if run['stopped'] else 'none'}, held out "
                   f"{run['heldout_mean']:.2f}", flush=True)
         print('| ' + ' | '.join(median_cells(name, flags, list(runs.values()))) + ' |', flush=True)
-    if options.record:
+    if options.record:          # again at the end: the table as this code renders every run held
+        save_medians(options.record, command, seeds, extra, done)
         print(f"recorded in benchmarks/results/{options.record}.json")
 
 

@@ -399,16 +399,16 @@ def test_late_phase_records_its_table_under_its_own_command(tmp_path, monkeypatc
 def test_ablations_medians_are_over_the_seeds_with_never_later_than_any(tmp_path, monkeypatch):
     import ablations
     import record
-    assert ablations.median_range([3e5, None, 1e5], lambda v: f"{v:,.0f}") == '300,000 (100,000 .. never)'
-    assert ablations.median_range([None, None, 1e5], lambda v: f"{v:,.0f}") == 'never (100,000 .. never)'
-    assert ablations.median_range([-99.0, -101.0], lambda v: f"{v:.1f}") == '-100.0 (-101.0 .. -99.0)'
+    assert ablations.median_range([3e5, None, 1e5], lambda v: f"{v:,.0f}") == ['300,000', '100,000 .. never']
+    assert ablations.median_range([None, None, 1e5], lambda v: f"{v:,.0f}") == ['never', '100,000 .. never']
+    assert ablations.median_range([-99.0, -101.0], lambda v: f"{v:.1f}") == ['-100.0', '-101.0 .. -99.0']
     monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
     args = ['ROWS=4', 'SEEDS=0,1', '--medians', '--heldout', '20', *TINY, 'TRAINING_EPISODES=100000',
             'MAX_ENV_STEPS=3000', '--record', 'x']
     out = run_benchmark('ablations.py', args, tmp_path)
     assert out.returncode == 0, out.stderr
     [row] = record.load('x')['rows']
-    assert row[:3] == ['no entropy bonus', 'ENTROPY_COEF=0', '2'] and row[4] == 'never (never .. never)'
+    assert row[:3] == ['no entropy bonus', 'ENTROPY_COEF=0', '2'] and row[5:7] == ['never', 'never .. never']
     assert len(re.findall(r'^no entropy bonus, SEED=\d: ', out.stdout, re.MULTILINE)) == 2
     # run again, it goes on from the record: every run it holds is not run again
     import first_threshold
