@@ -86,9 +86,9 @@ VALUE_UPDATES = 2             # steps that fit the value network to each batch's
 LR_HALF_LIFE = 400_000        # env steps in which the policy's learning rate halves; None: constant
 MAX_GRAD_NORM = 2.0           # clip the policy gradient's norm to this before its step; None: never
 ADAM_BETA1 = 0.5              # Adam's beta_1 for both networks: how long its average of gradients is
-RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (keeps it near 1)
+RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (of order 1, not 100)
 NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0, std 1
-POLICY_AVERAGE = 0.603        # evaluate and save avg <- avg + this * (theta - avg); 1: theta itself
+POLICY_AVERAGE = 0.603        # evaluate and save avg <- avg + this * (theta - avg); 1: no average
 SUCCESS_GUARD = True          # True: a batch where no episode reached the goal trains only H(pi)
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
 HIDE_VELOCITY = False         # True: the policy sees the position only (POLICY='lstm'; V sees all)
@@ -441,7 +441,8 @@ def reinforce_loss(policy_network, observations, actions, advantages, entropy_co
 
 def compute_advantages(returns, baseline, normalize):
     """A_t = G_t - b(s_t), with normalize standardised across the batch (the article did so within
-    one episode: for MountainCar's constant -1 rewards, a signal that depends only on t). The 1e-8
+    one episode: with MountainCar's -1 rewards, G_t there says only how many steps were left, early
+    or late, not good or bad). The 1e-8
     (the article: 1e-9, lost in float32 beside a real std) guards a batch of equal A_t."""
     advantages = returns - baseline
     if normalize and len(advantages) > 1:
@@ -484,11 +485,11 @@ class REINFORCE:
     def __init__(self, envs, policy_network, value_network, config, device):
         self.envs, self.config, self.device = envs, config, device
         self.policy_network, self.value_network = policy_network, value_network
-        # What evaluations score and the checkpoint saves: a running (Polyak) average of the weights
+        # What evaluations score and the checkpoint saves: a running average of the weights (POLICY_AVERAGE)
         self.average_policy = copy.deepcopy(policy_network)
         # gamma^k, k = ACTION_REPEAT: the returns look as far ahead in env steps whatever k is
         self.gamma = config['GAMMA'] ** config['ACTION_REPEAT']
-        # Each trainer its own Adams (the article passed its Optuna wrapper); foreach: one call, same numbers
+        # Two Adams of its own, pi's and V's (the article passed its Optuna wrapper as the optimizer)
         betas = (config['ADAM_BETA1'], 0.999)
         self.optimizer = optim.Adam(policy_network.parameters(), lr=config['LEARNING_RATE'],
                                     betas=betas, foreach=True)
@@ -507,7 +508,7 @@ class REINFORCE:
         returns the evaluations (the article: the mean training reward). A line, a log row and a
         checkpoint with each evaluation (TrainingRun: lines, log, checkpoints, Ctrl-C)."""
         config, interval = self.config, self.config['EVAL_INTERVAL']
-        # at multiples of EVAL_INTERVAL env steps: runs of any batch size evaluate at the same points
+        # at the first update past each multiple of EVAL_INTERVAL env steps, whatever the batch size
         next_evaluation = (self.env_steps // interval + 1) * interval
         with TrainingRun(self, max_env_steps, save_model, quiet, log, on_evaluation) as run:
             while True:
@@ -616,7 +617,7 @@ class REINFORCE:
         if config['SUCCESS_GUARD'] and not any(e.terminated for e in episodes):
             # ADDED: every episode was cut before the goal: the returns differ only by noise, which
             # standardising would blow up. A_t = 0: pi's step follows the entropy bonus (and Adam's
-            # momentum) toward uniform, whose random walk reaches the goal (V, the average update).
+            # momentum) toward uniform actions, whose random walk reaches the goal; V still learns.
             advantages = torch.zeros_like(advantages)
         if config['MAX_LAG'] is not None:     # ADDED: learn only from recent steps (MAX_LAG)
             advantages = advantages * recent_steps(episodes, self.updates, config['MAX_LAG']).to(self.device)
@@ -632,7 +633,7 @@ class REINFORCE:
             entropy += chunk_entropy.item() * weight
             loss += policy_loss.item() * weight
         # REINFORCE: theta <- theta - lr * Adam(grad loss), a step up the estimated gradient.
-        # ADDED: lr = LEARNING_RATE * 2^(-env steps / LR_HALF_LIFE); late, big steps shake it loose
+        # ADDED: lr = LEARNING_RATE * 2^(-env steps / LR_HALF_LIFE): big steps late knock a good policy off
         if config['LR_HALF_LIFE'] is not None:
             halvings = self.env_steps / config['LR_HALF_LIFE']
             self.optimizer.param_groups[0]['lr'] = config['LEARNING_RATE'] * 0.5 ** halvings
@@ -673,7 +674,7 @@ class REINFORCE:
         return checkpoints.load(self, path, Episode)
 
 
-# %% Evaluation and the video: the standard env (200-step limit, its own reward), greedy actions
+# %% Evaluation and the video: the standard env (200-step limit, its own reward), greedy held actions
 
 
 @torch.inference_mode()
@@ -685,10 +686,11 @@ def greedy_actions(policy_network, observations, device):
 
 def evaluate_policy(policy_network, env_id, n_episodes, first_seed, device='cpu', pass_mark=None,
                     progress=None, vector=False):
-    """Greedy returns of n_episodes episodes of the unmodified env (its 200-step limit, its reward)
-    on seeds first_seed, first_seed + 1, ..., side by side (vector=True: the vector env, the same
-    numbers). With a pass_mark, it gives up once the mean can no longer reach it: every reward of
-    MountainCar-v0 is -1, so a return so far bounds the final one. progress: counts the steps."""
+    """Greedy returns of n_episodes episodes of the standard env (its 200-step limit, its reward),
+    each action held as in training, on seeds first_seed, first_seed + 1, ..., side by side
+    (vector=True: the vector env, the same numbers). With a pass_mark, it gives up once the mean
+    can no longer reach it: every reward of MountainCar-v0 is -1, so a return so far bounds the
+    final one. progress: counts the steps."""
     envs = make_envs(n_episodes, make_env, env_id, policy_network.frames, policy_network.action_repeat, vector)
     observations = envs.reset(range(first_seed, first_seed + n_episodes))
     returns = np.zeros(n_episodes)
