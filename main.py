@@ -113,7 +113,7 @@ PICTURE_PATH = 'model/policy.png'  # after training: greedy action and V(s) over
 VIDEO_PATH = 'model/video.mp4'  # where SAVE_VIDEO writes the mp4 (a path ending in .gif: a GIF)
 PARAMS_PATH = 'params.pkl'    # tuned flags: written by FINETUNE, read by LOAD_PARAMS
 LOAD_PARAMS = False           # True: train with the tuned flags in PARAMS_PATH
-STORAGE = 'model/study.log'   # a path ending in .log: a journal file; or postgresql://user:pw@host/db
+STORAGE = 'model/study-held.log'   # a path ending in .log: a journal file; or postgresql://user:pw@host/db
 STUDY_NAME = 'reinforce'      # the study's name in STORAGE (a rerun continues it)
 FINETUNE_STEPS = 600_000      # most env steps of training for each seed of a trial (to its stop)
 FINETUNE_SEEDS = 5            # training seeds per trial; its score is the mean over them
@@ -737,8 +737,9 @@ class Optimizer:
     """4.4: the article's Optuna wrapper (not a torch optimizer: REINFORCE builds its own Adam).
     The article reused one network for every trial and kept its study in memory; here every trial
     trains fresh networks, and the study lives in STORAGE, shared by any number of workers. A trial
-    scores (the article: the mean training reward) the env steps until the averaged policy first
-    scores -110 on fixed validation starts, mean of FINETUNE_SEEDS seeds, if all reach STOP_RETURN."""
+    scores (the article: the mean training reward) the env steps until the averaged policy scores
+    -110 on fixed validation starts and holds it (the next 5 checks, or every check to a confirmed
+    stop, -110 too), mean of FINETUNE_SEEDS seeds, if all reach STOP_RETURN."""
 
     # (low, high): drawn on a log scale; a list: the values to try. Every default lies inside.
     SEARCH_SPACE = {
@@ -774,12 +775,12 @@ class Optimizer:
         seeds = []
         for k in range(config['FINETUNE_SEEDS']):
             trainer = build_trainer({**config, 'SEED': config['FINETUNE_SEED'] + k}, self.device)
-            race = studies.FirstThreshold(trial, k, config, lambda: self.score(trainer.average_policy))
+            race = studies.HeldCrossing(trial, k, config, lambda: self.score(trainer.average_policy))
             with studies.noting_divergence(trial), contextlib.closing(trainer.envs):
                 trainer.train(config['TRAINING_EPISODES'], config['FINETUNE_STEPS'],
                               config['MAX_TRAIN_SECONDS'], save_model=False, quiet=True,
                               on_evaluation=race.on_evaluation)
-            seeds.append(race.result(trainer))    # its env steps to -110, and how its run ended
+            seeds.append(race.result(trainer))    # its env steps to a held -110, how its run ended
         return studies.record_seeds(trial, seeds, config)     # the mean of the seeds' env steps
 
     def score(self, policy):

@@ -1,6 +1,6 @@
 """The Optuna study's plumbing: its storage (a journal file, or PostgreSQL), the measure of a
-trial's seed (FirstThreshold: env steps to -110 on fixed validation starts, and how the run
-ended), its budget of trials shared by every worker, the heartbeat that reruns a killed worker's
+trial's seed (HeldCrossing: env steps to a -110 that holds on fixed validation starts, and how
+the run ended), its budget of trials shared by every worker, the heartbeat that reruns a killed worker's
 trial, and its plots.
 
 Optimizer (main.py, the article's 4.4) holds the search space and the objective; this module
@@ -31,7 +31,7 @@ class StudyFull(Exception):
 
 
 def make_pruner(config):
-    """The pruner stops a trial whose points still to go to the threshold (FirstThreshold) are
+    """The pruner stops a trial whose points still to go to the threshold (HeldCrossing) are
     more than the median of the completed trials' at the same step. Median rather than
     successive halving: every trial reports at the same steps, which is what the median rule
     compares, and it needs no resource schedule. No pruning before 5 trials have completed (a
@@ -52,7 +52,7 @@ def open_study(config, pruner, search_space):
             if config['STUDY_NAME'] in names:     # loaded, not created again: create_study would
                 study = optuna.load_study(study_name=config['STUDY_NAME'], storage=backend,
                                           pruner=pruner)    # append an entry to the journal
-            else:        # fewest env steps to the threshold (Optimizer.objective)
+            else:        # fewest env steps to a held threshold (Optimizer.objective)
                 study = optuna.create_study(study_name=config['STUDY_NAME'], storage=backend,
                                             direction='minimize', load_if_exists=True, pruner=pruner)
             trials = study.trials
@@ -69,6 +69,12 @@ def open_study(config, pruner, search_space):
         raise UsageError(f"STUDY_NAME={config['STUDY_NAME']}: the study of that name in STORAGE="
                          f"{hide_password(storage)} maximizes a score (the greedy mean return of an "
                          "older objective); choose another STUDY_NAME or STORAGE")
+    if study.user_attrs.get('objective') != OBJECTIVE:
+        if trials:
+            raise UsageError(f"STUDY_NAME={config['STUDY_NAME']}: the study of that name in STORAGE="
+                             f"{hide_password(storage)} scores another measure (the first crossing of an "
+                             "older objective); choose another STUDY_NAME or STORAGE")
+        study.set_user_attr('objective', OBJECTIVE)
     if not trials and in_search_space(config, search_space):
         study.enqueue_trial({name: config[name] for name in search_space},
                             user_attrs={'the flags as given': True}, skip_if_exists=True)
@@ -136,40 +142,62 @@ def run_until_full(study, objective, n_trials, config):
           + (f"; trials {running} are still running in other workers" if running else ""))
 
 
-class FirstThreshold:
-    """The study's measure of one training seed of a trial: the env steps until the averaged policy
-    first scores the env's threshold (-110) on the study's fixed validation starts (fixed_starts),
-    checked at each evaluation of the run. score(): that greedy mean, in full (no giving up: how
+HOLD_CHECKS = 5     # the checks after a crossing that must score the threshold too (50,000 env steps)
+OBJECTIVE = 'the first held crossing'    # the study's user attribute: a study of another is refused
+
+
+class HeldCrossing:
+    """The study's measure of one training seed of a trial: the env steps at the first check from
+    which the averaged policy's greedy mean on the study's fixed validation starts (fixed_starts)
+    scores the env's threshold (-110) at it and at the next HOLD_CHECKS checks, or at it and every
+    check until the run stopped at a confirmed STOP_RETURN: a crossing that holds, where the first
+    crossing would reward a policy that swings about -110. score(): that greedy mean, in full (how
     far a policy still is counts too). At each check it hands the pruner the points still to go
-    (0 once there) and beats the trial's heartbeat (see rerun_lost_trials)."""
+    (the least so far of the worst shortfall over the last HOLD_CHECKS + 1 checks, a check not yet
+    made counted as a policy that never reaches the goal; 0 once held) and beats the trial's
+    heartbeat (see rerun_lost_trials)."""
 
     def __init__(self, trial, seed_index, config, score):
         self.trial, self.seed_index, self.config, self.score = trial, seed_index, config, score
         self.threshold = reward_threshold(config['ENV_ID'])
-        self.first, self.to_go = None, float('inf')   # env steps at the first crossing; points
+        # the points from a policy that never reaches the goal (-200 on MountainCar-v0) to the threshold
+        self.span = self.threshold + gym.spec(config['ENV_ID']).max_episode_steps
+        self.checks = []        # (env steps, score) of every check until the crossing held
+        self.held, self.to_go = None, float('inf')
 
     def on_evaluation(self, record):
-        if self.first is None:
-            self.to_go = min(self.to_go, max(0.0, self.threshold - self.score()))
+        if self.held is None:
+            self.checks.append((record['env_steps'], self.score()))
+            window = self.checks[-(HOLD_CHECKS + 1):]
+            unmade = HOLD_CHECKS + 1 - len(window)
+            worst = max([self.span] * unmade + [self.threshold - score for _, score in window])
+            self.to_go = min(self.to_go, max(0.0, worst))
             if self.to_go == 0:
-                self.first = record['env_steps']
+                self.held = window[0][0]
         report_evaluation(self.trial, self.seed_index, self.to_go, record['env_steps'], self.config)
 
+    def held_to_the_stop(self):
+        """The first check of the run of checks at the threshold that ends with the last, where
+        the run stopped at a confirmed STOP_RETURN before HOLD_CHECKS more checks were made."""
+        streak = None
+        for env_steps, score in self.checks:
+            streak = (streak or env_steps) if score >= self.threshold else None
+        return streak
+
     def steps(self):
-        """The env steps to the first crossing; where there was none in FINETUNE_STEPS, censored:
-        FINETUNE_STEPS * (1 + to_go / span), span the points from a policy that never reaches the
-        goal (-200 on MountainCar-v0) to the threshold, so that nearer is better, never better
-        than a crossing."""
-        if self.first is not None:
-            return self.first
-        span = self.threshold + gym.spec(self.config['ENV_ID']).max_episode_steps
-        return self.config['FINETUNE_STEPS'] * (1 + min(self.to_go / span, 1.0))
+        """The env steps to the held crossing; where none held in FINETUNE_STEPS, censored:
+        FINETUNE_STEPS * (1 + to_go / span), so that nearer is better, never better than a hold."""
+        if self.held is not None:
+            return self.held
+        return self.config['FINETUNE_STEPS'] * (1 + min(self.to_go / self.span, 1.0))
 
     def result(self, trainer):
-        """The seed's env steps to the threshold (steps()), and how its run ended: its env steps,
-        whether it stopped at a confirmed STOP_RETURN, and where it did not, its last policy's
-        score on the fixed starts (as many episodes as a confirmation: as good a verdict)."""
+        """The seed's env steps to the held crossing (steps()), and how its run ended: its env
+        steps, whether it stopped at a confirmed STOP_RETURN, and where it did not, its last
+        policy's score on the fixed starts (as many episodes as a confirmation: as good a verdict)."""
         stopped = trainer.history[-1]['solved']
+        if stopped and self.held is None:
+            self.held = self.held_to_the_stop()
         return {'steps': self.steps(), 'env_steps': trainer.env_steps, 'stopped': stopped,
                 'score': None if stopped else self.score()}
 
@@ -183,7 +211,7 @@ def fixed_starts(config):
 
 def record_seeds(trial, seeds, config):
     """Writes on the trial each seed's env steps to the threshold and how its run ended
-    (FirstThreshold.result), and returns the mean of the env steps: the trial's value. A seed
+    (HeldCrossing.result), and returns the mean of the env steps: the trial's value. A seed
     that neither stopped at a confirmed STOP_RETURN nor ends with a policy that scores it is
     unsolved; a trial with one is infeasible, to the sampler (a constraint) and to best_trial:
     it cannot win."""

@@ -240,25 +240,35 @@ def test_finetune_then_train_uses_the_best_flags(tiny, tmp_path):
     assert all(saved[name] == value for name, value in best.items())
 
 
-def test_the_measure_is_the_env_steps_to_the_first_crossing_censored_by_the_distance_left(tiny):
-    config = main.parse_flags([*tiny, 'FINETUNE_STEPS=40000', 'EVAL_INTERVAL=10000'])
+def test_the_measure_is_the_env_steps_to_a_crossing_that_holds_censored_by_the_distance_left(tiny):
+    config = main.parse_flags([*tiny, 'FINETUNE_STEPS=100000', 'EVAL_INTERVAL=10000'])
     study = optuna.create_study(direction='minimize')
 
-    def race(scores):
+    class Run:       # what result() reads of a trainer: how its run ended
+        def __init__(self, stopped):
+            self.history, self.env_steps = [{'solved': stopped}], 0
+
+    def race(scores, stopped=False):
         trial = study.ask()
-        first = studies.FirstThreshold(trial, 0, config, iter(scores).__next__)
+        held = studies.HeldCrossing(trial, 0, config, iter(scores + [-150.0]).__next__)
         for k, _ in enumerate(scores):
-            first.on_evaluation({'env_steps': 10_000 * (k + 1) + 37})
-        return first, study._storage.get_trial(trial._trial_id).intermediate_values
-    crossed, reported = race([-200.0, -150.0, -108.0, -120.0])
-    assert crossed.steps() == 30_037                    # the first at -110 or better
-    assert reported == {10_000: 90.0, 20_000: 40.0, 30_000: 0.0, 40_000: 0.0}   # points to go
-    # never there: the budget and a share of it for the closest it came, 10 of the 90 points
-    # from -200 to -110
-    short, _ = race([-200.0, -120.0, -130.0, -125.0])
-    assert short.steps() == pytest.approx(40_000 * (1 + 10 / 90))
-    never, _ = race([-200.0] * 4)
-    assert never.steps() == 80_000
+            held.on_evaluation({'env_steps': 10_000 * (k + 1) + 37})
+        steps = held.result(Run(stopped))['steps']
+        return steps, study._storage.get_trial(trial._trial_id).intermediate_values
+    # a swing back below -110 within five checks does not hold: the crossing that holds is later
+    steps, reported = race([-200.0, -108.0, -109.0, -120.0, -105.0, -104.0, -110.0, -103.0, -106.0, -101.0])
+    assert steps == 50_037
+    # points to go: the worst shortfall of the last six checks (unmade ones -200: 90 points short),
+    # the least so far, 0 once six in a row scored -110 or better
+    assert reported == {10_000: 90.0, 20_000: 90.0, 30_000: 90.0, 40_000: 90.0, 50_000: 90.0,
+                        60_000: 90.0, 70_000: 10.0, 80_000: 10.0, 90_000: 10.0, 100_000: 0.0}
+    # a run that stopped at a confirmed STOP_RETURN holds from the start of its last streak
+    assert race([-200.0, -108.0, -120.0, -105.0, -103.0], stopped=True)[0] == 40_037
+    # none held and no stop: the budget and a share of it for the closest six came, 10 of 90 points
+    assert race([-200.0, -105.0, -104.0, -103.0, -102.0, -101.0, -120.0, -101.0])[0] == pytest.approx(
+        100_000 * (1 + 10 / 90))
+    assert race([-200.0] * 4)[0] == 200_000
+    assert race([-105.0] * 3)[0] == 200_000       # fewer than six checks and no stop: not held
 
 
 def test_the_fixed_starts_are_validation_seeds_no_run_evaluates_or_tests_on(tiny):
@@ -306,6 +316,20 @@ def test_a_study_of_the_older_objective_is_refused_untouched(tmp_path):
     assert result.stderr.strip().splitlines() == [
         f"main.py: error: STUDY_NAME=reinforce: the study of that name in STORAGE={storage} "
         "maximizes a score (the greedy mean return of an older objective); choose another "
+        "STUDY_NAME or STORAGE"]
+    assert storage.read_bytes() == journal
+
+
+def test_a_study_of_the_first_crossing_is_refused_untouched(tmp_path):
+    storage = tmp_path / 'study.log'
+    study = optuna.create_study(study_name='reinforce', storage=make_storage(str(storage)), direction='minimize')
+    study.add_trial(optuna.trial.create_trial(value=70_000.0))     # its trials scored the first crossing
+    journal = storage.read_bytes()
+    result = main_in_process(['FINETUNE=True', 'TRAIN=False', f'STORAGE={storage}'], tmp_path)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        f"main.py: error: STUDY_NAME=reinforce: the study of that name in STORAGE={storage} "
+        "scores another measure (the first crossing of an older objective); choose another "
         "STUDY_NAME or STORAGE"]
     assert storage.read_bytes() == journal
 
