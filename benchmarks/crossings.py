@@ -11,7 +11,7 @@ every 10,000 env steps or so (at the first update after each multiple), in order
 import math
 import statistics
 
-HELD_CHECKS = 5
+HELD_CHECKS = 5          # as plumbing/study.py's: the study scores the held crossing these measure
 MEANS_AT = (50_000, 100_000, 200_000)
 
 

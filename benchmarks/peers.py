@@ -11,7 +11,7 @@ held-out starts every 10,000 env steps, under either condition:
     python3 -m venv .venv-peers && .venv-peers/bin/pip install -r benchmarks/requirements-peers.txt
     .venv-peers/bin/python benchmarks/peers.py [--algos dqn,qrdqn,trpo,ppo,a2c] [--seeds 0,1,2,3,4]
         [--action-repeat 1] [--train-time-limit 200] [--every 10000] [--min-steps 300000]
-        [--budget-scale 1.0] [--threads 1] [--record NAME]
+        [--budget-scale 1.0] [--tuned STUDY_RECORD] [--threads 1] [--record NAME]
 
 Budgets and checks count env steps under both conditions (an agent's step holding its action 8
 env steps counts 8). Every agent trains to the longer of its zoo budget (DQN and QR-DQN 120k env
@@ -28,7 +28,8 @@ and 200k env steps; and the held-out mean at the end of its budget. --record NAM
 table and every check (benchmarks/peers_picture.py draws them), after every seed; run again, it
 measures only the seeds the record does not hold under the same options. Its packages are in a venv of
 its own, never the project's: the tests do not need them. --budget-scale shrinks every budget (a
-quick check); --threads sets PyTorch's threads (1: one run per core, two runs side by side).
+quick check); --tuned STUDY_RECORD trains with the best flags a study of peer_study.py found
+(its record) in place of the zoo's; --threads sets PyTorch's threads (1: one run per core).
 """
 import argparse
 import fcntl
@@ -75,14 +76,15 @@ def agent_class(name):
     return getattr(stable_baselines3, name.upper())
 
 
-def heldout_mean(model, normalizer, action_repeat):
-    """The greedy mean return on the held-out starts: gymnasium's MountainCar-v0 to the bit, its
-    200-step limit, each action held for action_repeat env steps, all 1,000 cars at once, each
-    action the agent's deterministic one on the observation as it saw them in training."""
-    cars = MountainCarVector(HELDOUT_EPISODES, action_repeat=action_repeat)
-    observations = cars.reset(range(HELDOUT_SEED, HELDOUT_SEED + HELDOUT_EPISODES))
-    returns = np.zeros(HELDOUT_EPISODES)
-    running = np.arange(HELDOUT_EPISODES)
+def heldout_mean(model, normalizer, action_repeat, first_seed=HELDOUT_SEED, episodes=HELDOUT_EPISODES):
+    """The greedy mean return on the held-out starts (or the episodes from first_seed on):
+    gymnasium's MountainCar-v0 to the bit, its 200-step limit, each action held for action_repeat
+    env steps, all the cars at once, each action the agent's deterministic one on the observation
+    as it saw them in training."""
+    cars = MountainCarVector(episodes, action_repeat=action_repeat)
+    observations = cars.reset(range(first_seed, first_seed + episodes))
+    returns = np.zeros(episodes)
+    running = np.arange(episodes)
     while running.size:
         seen = observations if normalizer is None else normalizer.normalize_obs(observations)
         actions, _ = model.predict(seen, deterministic=True)
@@ -106,25 +108,40 @@ def training_envs(zoo, seed, action_repeat, time_limit):
     return envs
 
 
-def exploration_in_env_steps(model, zoo, counter):
+def exploration_in_env_steps(model, flags, zoo_budget, counter):
     """DQN's and QR-DQN's epsilon as the zoo schedules it, but by env steps: from 1 to its final
     rate over the first exploration_fraction of the zoo's budget, whatever this run's budget and hold."""
-    fraction, final = zoo['kwargs']['exploration_fraction'], zoo['kwargs']['exploration_final_eps']
-    end = fraction * zoo['n_timesteps']
+    fraction, final = flags['exploration_fraction'], flags['exploration_final_eps']
+    end = fraction * zoo_budget
     model.exploration_schedule = lambda _progress: 1.0 + (final - 1.0) * min(1.0, counter['env_steps'] / end)
 
 
-def run_one(name, seed, every, budget, action_repeat, time_limit):
-    """Trains one agent on one seed, checked every `every` env steps: its (env steps, held-out
-    mean) checks, and its held-out mean at the end of the budget."""
+def agent_flags(zoo, tuned):
+    """The zoo's flags, with a study's tuned ones (peer_study.py) in their place where given;
+    net_arch, a network's hidden layers, goes into policy_kwargs."""
+    flags = {**zoo['kwargs'], **{k: v for k, v in tuned.items() if k != 'net_arch'}}
+    if 'net_arch' in tuned:          # '64,64': two hidden layers of 64
+        net_arch = [int(width) for width in tuned['net_arch'].split(',')]
+        flags['policy_kwargs'] = {**flags.get('policy_kwargs', {}), 'net_arch': net_arch}
+    return flags
+
+
+def run_one(name, seed, every, budget, action_repeat, time_limit, tuned=None,
+            first_seed=HELDOUT_SEED, on_check=None):
+    """Trains one agent on one seed, checked every `every` env steps on the held-out starts (or
+    the 1,000 from first_seed on): its (env steps, mean) checks, and its mean at the end of the
+    budget. tuned: flags in place of the zoo's; on_check(env_steps, mean): False stops training."""
     from stable_baselines3.common.callbacks import BaseCallback
     zoo = ZOO[name]
+    if tuned and 'gamma' in tuned:
+        zoo = {**zoo, 'kwargs': {**zoo['kwargs'], 'gamma': tuned['gamma']}}    # VecNormalize's too
     envs = training_envs(zoo, seed, action_repeat, time_limit)
     normalizer = envs if zoo['normalize'] else None
-    model = agent_class(name)('MlpPolicy', envs, seed=seed, device='cpu', verbose=0, **zoo['kwargs'])
+    flags = agent_flags(zoo, tuned or {})
+    model = agent_class(name)('MlpPolicy', envs, seed=seed, device='cpu', verbose=0, **flags)
     counter, checks = {'env_steps': 0}, []
     if name in ('dqn', 'qrdqn'):
-        exploration_in_env_steps(model, zoo, counter)
+        exploration_in_env_steps(model, flags, zoo['n_timesteps'], counter)
 
     class Check(BaseCallback):
         def _on_training_start(self):
@@ -132,13 +149,15 @@ def run_one(name, seed, every, budget, action_repeat, time_limit):
 
         def _on_step(self):
             counter['env_steps'] += sum(info.get('env_steps', 1) for info in self.locals['infos'])
+            going_on = True
             if counter['env_steps'] >= self.next:
-                checks.append((counter['env_steps'], heldout_mean(self.model, normalizer, action_repeat)))
+                checks.append((counter['env_steps'], heldout_mean(self.model, normalizer, action_repeat, first_seed)))
                 self.next += every
-            return counter['env_steps'] < budget
+                going_on = on_check is None or on_check(*checks[-1]) is not False
+            return going_on and counter['env_steps'] < budget
 
     model.learn(total_timesteps=budget, callback=Check())   # agent steps never outrun env steps
-    return checks, heldout_mean(model, normalizer, action_repeat)
+    return checks, heldout_mean(model, normalizer, action_repeat, first_seed)
 
 
 def agent_rows(label, runs, budget):
@@ -170,6 +189,8 @@ def main_benchmark(argv):
     parser.add_argument('--every', type=int, default=10_000, help='env steps between held-out checks')
     parser.add_argument('--min-steps', type=int, default=300_000, help="train to at least this (or the zoo's budget)")
     parser.add_argument('--budget-scale', type=float, default=1.0, help='shrink every budget (a quick check)')
+    parser.add_argument('--tuned', metavar='STUDY_RECORD',
+                        help="the best flags of peer_study.py's record STUDY_RECORD in place of the zoo's")
     parser.add_argument('--threads', type=int, default=1, help="PyTorch's threads")
     parser.add_argument('--record', metavar='NAME', help='write the table and the checks to benchmarks/results/NAME.json')
     args = parser.parse_args(argv)
@@ -179,12 +200,16 @@ def main_benchmark(argv):
     print(f"each action held {args.action_repeat} env steps, training episodes cut at "
           f"{args.train_time_limit:,}; held-out checks every {args.every:,} env steps")
     print('| ' + ' | '.join(COLUMNS) + ' |', flush=True)
+    tuned = record.load(args.tuned)['data'] if args.tuned else None
     for name in args.algos.split(','):
+        if tuned and tuned['algo'] != name:
+            raise SystemExit(f"peers.py: --tuned {args.tuned} tuned {tuned['algo']}, not {name}")
         budget = int(max(ZOO[name]['n_timesteps'], args.min_steps) * args.budget_scale)
         runs = recorded_runs(args, name.upper(), seeds)
         for seed in seeds:
             if seed not in runs:
-                runs[seed] = run_one(name, seed, args.every, budget, args.action_repeat, args.train_time_limit)
+                runs[seed] = run_one(name, seed, args.every, budget, args.action_repeat, args.train_time_limit,
+                                     tuned and tuned['best_flags'])
             print('| ' + ' | '.join(agent_rows(name.upper(), {seed: runs[seed]}, budget)[0]) + ' |', flush=True)
             if args.record:      # after every seed: a run stopped later keeps the seeds it finished
                 save_merged(args.record, args, agent_rows(name.upper(), runs, budget),
@@ -195,7 +220,10 @@ def main_benchmark(argv):
 
 
 def recorded_options(args):
-    return {k: v for k, v in vars(args).items() if k not in ('algos', 'threads', 'record')}
+    """What a record's runs were measured under: every option but the agents, the threads, the
+    record, and --tuned where it is not given."""
+    return {k: v for k, v in vars(args).items()
+            if k not in ('algos', 'threads', 'record') and not (k == 'tuned' and v is None)}
 
 
 def recorded_runs(args, label, seeds):

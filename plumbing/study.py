@@ -142,18 +142,18 @@ def run_until_full(study, objective, n_trials, config):
           + (f"; trials {running} are still running in other workers" if running else ""))
 
 
-HOLD_CHECKS = 5     # the checks after a crossing that must score the threshold too (50,000 env steps)
+HELD_CHECKS = 5     # the checks after a crossing that must score the threshold too (50,000 env steps)
 OBJECTIVE = 'the first held crossing'    # the study's user attribute: a study of another is refused
 
 
 class HeldCrossing:
     """The study's measure of one training seed of a trial: the env steps at the first check from
     which the averaged policy's greedy mean on the study's fixed validation starts (fixed_starts)
-    scores the env's threshold (-110) at it and at the next HOLD_CHECKS checks, or at it and every
+    scores the env's threshold (-110) at it and at the next HELD_CHECKS checks, or at it and every
     check until the run stopped at a confirmed STOP_RETURN: a crossing that holds, where the first
     crossing would reward a policy that swings about -110. score(): that greedy mean, in full (how
     far a policy still is counts too). At each check it hands the pruner the points still to go
-    (the least so far of the worst shortfall over the last HOLD_CHECKS + 1 checks, a check not yet
+    (the least so far of the worst shortfall over the last HELD_CHECKS + 1 checks, a check not yet
     made counted as a policy that never reaches the goal; 0 once held) and beats the trial's
     heartbeat (see rerun_lost_trials)."""
 
@@ -168,8 +168,8 @@ class HeldCrossing:
     def on_evaluation(self, record):
         if self.held is None:
             self.checks.append((record['env_steps'], self.score()))
-            window = self.checks[-(HOLD_CHECKS + 1):]
-            unmade = HOLD_CHECKS + 1 - len(window)
+            window = self.checks[-(HELD_CHECKS + 1):]
+            unmade = HELD_CHECKS + 1 - len(window)
             worst = max([self.span] * unmade + [self.threshold - score for _, score in window])
             self.to_go = min(self.to_go, max(0.0, worst))
             if self.to_go == 0:
@@ -178,7 +178,7 @@ class HeldCrossing:
 
     def held_to_the_stop(self):
         """The first check of the run of checks at the threshold that ends with the last, where
-        the run stopped at a confirmed STOP_RETURN before HOLD_CHECKS more checks were made."""
+        the run stopped at a confirmed STOP_RETURN before HELD_CHECKS more checks were made."""
         streak = None
         for env_steps, score in self.checks:
             streak = (streak or env_steps) if score >= self.threshold else None

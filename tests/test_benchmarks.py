@@ -425,3 +425,27 @@ def test_peers_help_names_both_conditions_and_every_agent(tmp_path):
     assert out.returncode == 0
     for word in ('--action-repeat', '--train-time-limit', 'dqn', 'qrdqn', 'trpo', 'ppo', 'a2c'):
         assert word in out.stdout
+
+
+def test_the_peer_study_measures_as_reinforces_study_does_from_the_zoos_flags():
+    import peer_study
+    import peers
+    from plumbing import study as studies
+    from plumbing.command_line import VALIDATION_SEEDS
+    import crossings
+    config = main.parse_flags([])
+    assert crossings.HELD_CHECKS == studies.HELD_CHECKS       # the benchmarks' held crossing is the study's
+    # the same fixed validation starts and training seeds as REINFORCE's study
+    assert (peer_study.VALIDATION_SEED + VALIDATION_SEEDS - peer_study.STARTS,
+            peer_study.STARTS) == studies.fixed_starts(config)
+    assert list(peer_study.TRAINING_SEEDS) == [config['FINETUNE_SEED'] + k for k in range(config['FINETUNE_SEEDS'])]
+    # its first trial is the zoo's flags, each inside the space the study searches
+    for algo, space in peer_study.SEARCH_SPACES.items():
+        zoo = peer_study.ZOO_VALUES[algo]
+        assert set(zoo) == set(space)
+        given = peers.ZOO[algo]['kwargs']          # the zoo's own, where it sets them
+        assert all(zoo[k] == v for k, v in given.items() if k in zoo)
+        arch = given.get('policy_kwargs', {}).get('net_arch', [64, 64])    # sb3's MlpPolicy default
+        assert peers.agent_flags(peers.ZOO[algo], {'net_arch': zoo['net_arch']})['policy_kwargs']['net_arch'] == arch
+        for name, values in space.items():
+            assert zoo[name] in values if isinstance(values, list) else values[0] <= zoo[name] <= values[1]
