@@ -5,8 +5,9 @@ worth naming (the best, the flags as given, the trials queued by hand), each wit
 
 STORAGE is a journal file (default: the shipped model/study.log) or a database URL, as main.py's
 STORAGE flag. A trial's score is what Optimizer.objective returned: the mean over its training
-seeds of the env steps to the first greedy mean of -110 on the validation starts (a study of the
-greedy-mean objective, model/study-greedy-mean.log: a greedy mean return).
+seeds of the env steps to a held greedy mean of -110 on the validation starts (model/study-held.log),
+or to the first (the shipped model/study.log), or for the greedy-mean objective
+(model/study-greedy-mean.log) a greedy mean return.
 """
 import argparse
 import os
@@ -17,7 +18,7 @@ import optuna
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [HERE, os.path.join(HERE, '..')]
 import record  # noqa: E402
-from plumbing.study import counted_trials, make_storage  # noqa: E402
+from plumbing.study import OBJECTIVE, best_trial, counted_trials, make_storage  # noqa: E402
 
 
 def score(study, trial):
@@ -25,6 +26,8 @@ def score(study, trial):
     return; this project's minimizes env steps."""
     if study.direction == optuna.study.StudyDirection.MAXIMIZE:
         return 'greedy mean return (the greedy-mean objective)', f"{trial.value:.2f}"
+    if study.user_attrs.get('objective') == OBJECTIVE:
+        return 'env steps to a held -110, mean over its seeds', f"{trial.value:,.0f}"
     return 'env steps to the first -110, mean over its seeds', f"{trial.value:,.0f}"
 
 
@@ -59,7 +62,7 @@ def summary(study):
             ['env steps of training, every trial together (the tuning budget)', f"{sum(map(env_steps, trials)):,}"],
             ['complete / pruned / failed', f"{states['COMPLETE']} / {states['PRUNED']} / {states['FAIL']}"],
             ['minutes from the first start to the last end', f"{(max(ended) - min(started)).total_seconds() / 60:.0f}"]]
-    rows += trial_rows(study, 'the best', study.best_trial)
+    rows += trial_rows(study, 'the best', best_trial(study))     # as the study chose it: constraints kept
     for trial in trials:
         if trial.user_attrs.get('the flags as given') and trial.state.name == 'COMPLETE':
             rows += trial_rows(study, 'the flags as given', trial)

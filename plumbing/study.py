@@ -330,7 +330,7 @@ def outcome(trial):
         return f"FAILED ({trial.user_attrs.get('failure', 'an error')})"
     said = [f"stopped at {e['env_steps']:,}" if e['stopped'] else f"{e['score']:.1f} at {e['env_steps']:,}"
             for e in trial.user_attrs.get('ends', [])]
-    return (f"{trial.value:,.0f} env steps to the threshold (mean of "
+    return (f"{trial.value:,.0f} env steps to a held threshold (mean of "
             f"{', '.join(f'{s:,.0f}' for s in trial.user_attrs.get('steps', []))}); "
             f"ends: {', '.join(said)}")
 
