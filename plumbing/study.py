@@ -344,14 +344,18 @@ def best_trial(study):
 
 
 def save_study_plots(study, config):
-    """The optimisation history and the flags' importances, as PNGs next to the study; each
-    path said in a line."""
+    """The optimisation history and the flags' importances, as PNGs next to the study, named
+    after its journal file (model/study-held.log: model/study-held-history.png) or, in a
+    database, after STUDY_NAME; each path said in a line."""
     import matplotlib               # imported here: only a study needs it
     matplotlib.use('Agg')           # no display
     import matplotlib.pyplot as plt
     from optuna.visualization import matplotlib as plots
     storage = config['STORAGE']
-    folder = os.path.dirname(storage) if storage.endswith('.log') else os.path.dirname(config['MODEL_PATH'])
+    if storage.endswith('.log'):
+        stem = os.path.join(os.path.dirname(storage), os.path.basename(storage)[:-len('.log')])
+    else:
+        stem = os.path.join(os.path.dirname(config['MODEL_PATH']), config['STUDY_NAME'])
     complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
     for kind, plot in (('history', plots.plot_optimization_history),
                        ('importances', plots.plot_param_importances)):
@@ -360,7 +364,7 @@ def save_study_plots(study, config):
         with warnings.catch_warnings():
             warnings.simplefilter('ignore')   # the plots are "experimental"; few trials tie
             figure = plot(study).figure
-        path = os.path.join(folder, f"{config['STUDY_NAME']}-{kind}.png")
+        path = f"{stem}-{kind}.png"
         figure.set_size_inches(8, 5)
         atomic_write(path, lambda f: figure.savefig(f, format='png', dpi=100, bbox_inches='tight'))
         plt.close(figure)

@@ -61,7 +61,7 @@ def test_a_tiny_study_end_to_end_then_continued_then_loaded(tiny, tmp_path):
     best = studies.best_trial(load_study(tmp_path / 'study.log'))
     assert params == best.params
     for kind in ('history', 'importances'):
-        image = imageio.imread(tmp_path / f'reinforce-{kind}.png')
+        image = imageio.imread(tmp_path / f'study-{kind}.png')      # named after the journal
         assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 300
 
     # A rerun continues the study: with the same budget nothing is left to do, with a larger
