@@ -55,6 +55,10 @@ def agents(names):
     return found
 
 
+COLORS = {'REINFORCE': 'tab:green', 'DQN': 'tab:blue', 'QRDQN': 'tab:cyan', 'TRPO': 'tab:orange',
+          'PPO': 'tab:purple', 'A2C': 'tab:brown'}
+
+
 def draw(path, panels=PANELS):
     import matplotlib
     matplotlib.use('Agg')
@@ -63,9 +67,10 @@ def draw(path, panels=PANELS):
     for ax, (title, names) in zip(np.atleast_1d(axes), panels):
         for agent, runs in agents(names).items():
             steps, median, low, high = band(runs)
-            line, = ax.plot(steps, median, lw=2.4 if agent == 'REINFORCE' else 1.4,
-                            label=f"{agent} ({len(runs)} seeds)")
-            ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.12)
+            color = COLORS.get(agent, 'grey')       # one colour an agent, in both panels
+            ax.plot(steps, median, color=color, lw=2.4 if agent == 'REINFORCE' else 1.4,
+                    label=f"{agent} ({len(runs)} seeds)")
+            ax.fill_between(steps, low, high, color=color, alpha=0.12)
         ax.axhline(THRESHOLD, color='k', ls='--', lw=0.8)
         ax.set_xscale('log')
         ax.set_ylim(-200, -95)
