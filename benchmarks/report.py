@@ -59,6 +59,9 @@ def cell(name, row, column):
         matches = [r for r in record['rows'] if r[:len(labels)] == labels]
     if len(matches) != 1:
         raise SystemExit(f"report.py: record {name} has {len(matches)} rows '{row}'")
+    if not 1 <= int(column) <= len(matches[0]):
+        raise SystemExit(f"report.py: record {name}'s row '{row}' has no column {column} (it has "
+                         f"{len(matches[0])}): rerun its benchmark, or quote another column")
     return matches[0][int(column) - 1]
 
 

@@ -66,11 +66,13 @@ def test_a_figure_edited_by_hand_is_found_and_named(tmp_path, name):
         (tmp_path / name).write_text(text, encoding='utf-8')
 
 
-def test_every_figure_of_the_results_table_is_quoted_from_the_record():
+def test_every_figure_of_the_results_tables_is_quoted_from_the_record():
     results = README.split('## Results')[1].split('## Using it')[0]
-    rows = [line for line in results.splitlines() if line.startswith('| ') and not line.startswith('| what')]
-    assert len(rows) <= 10
-    for row in rows:
-        figures = row.split(' | ')[-1]
+    tables = [t.splitlines()[2:] for t in re.findall(r'(?:^\|.*\|\n)+', results, flags=re.M)]   # less headers
+    results_table, race = tables
+    assert len(results_table) <= 10
+    # the Results table's figures are its last column; the race's, every column but its conditions
+    quoted = [row.split(' | ')[-1] for row in results_table] + [c for row in race for c in row.split(' | ')[1:]]
+    for figures in quoted:
         typed = re.sub(r'<!-- cell .*? -->.*?<!-- /cell -->|threshold -?\d+', '', figures)
-        assert re.search(r'<!-- cell ', figures) and not re.search(r'\d', typed), row
+        assert re.search(r'<!-- cell ', figures) and not re.search(r'\d', typed), figures
