@@ -55,5 +55,8 @@ if __name__ == '__main__':
     if len(sys.argv) < 2 or sys.argv[1] not in VARIANTS:
         sys.exit(f"usage: python benchmarks/late_phase.py VARIANT [SEEDS=...] [NAME=value ...]; "
                  f"VARIANT is one of {', '.join(VARIANTS)}")
-    main.REINFORCE = late_phase_trainer(VARIANTS[sys.argv[1]])   # build_trainer makes this one
-    main_benchmark(sys.argv[2:], script=f'late_phase.py {sys.argv[1]}')
+    trainer, main.REINFORCE = main.REINFORCE, late_phase_trainer(VARIANTS[sys.argv[1]])   # build_trainer makes it
+    try:
+        main_benchmark(sys.argv[2:], script=f'late_phase.py {sys.argv[1]}')
+    finally:
+        main.REINFORCE = trainer         # run in a process that goes on (the tests), the trainer as it was
