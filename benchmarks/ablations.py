@@ -161,13 +161,8 @@ def medians_run(seed, flags, heldout):
 
 def recorded_runs(name, seeds, extra):
     """{change: {seed: run}} of the record NAME where it was measured on these seeds and flags."""
-    try:
-        old = record.load(name) if name else None
-    except FileNotFoundError:
-        return {}
-    if not old or old.get('data', {}).get('options') != {'seeds': seeds, 'flags': extra}:
-        return {}
-    return old['data']['runs']
+    old = record.load_measured(name, {'seeds': seeds, 'flags': extra})
+    return old['data']['runs'] if old else {}
 
 
 def save_medians(name, command, seeds, extra, runs):

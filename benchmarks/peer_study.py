@@ -24,13 +24,15 @@ import optuna
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [HERE, os.path.join(HERE, '..')]
+import main  # noqa: E402
 import peers  # noqa: E402
 import record  # noqa: E402
 from plumbing import study as studies  # noqa: E402
-from plumbing.command_line import VALIDATION_SEEDS  # noqa: E402
 
-TRAINING_SEEDS = range(100, 105)       # REINFORCE's study's FINETUNE_SEED and FINETUNE_SEEDS
-VALIDATION_SEED, STARTS = 1_000_000, 1000     # main.py's VALIDATION_SEED and CONFIRM_EPISODES
+# REINFORCE's study's training seeds and fixed validation starts, as main.py's flags set them
+CONFIG = main.parse_flags([])
+TRAINING_SEEDS = range(CONFIG['FINETUNE_SEED'], CONFIG['FINETUNE_SEED'] + CONFIG['FINETUNE_SEEDS'])
+FIRST_START, STARTS = studies.fixed_starts(CONFIG)
 EVERY = 10_000
 
 # (low, high): drawn on a log scale; a list: the values to try. The zoo's flags lie inside.
@@ -62,7 +64,6 @@ def suggest(trial, space):
 def objective(trial, args):
     tuned = suggest(trial, SEARCH_SPACES[args.algo])
     measure = {'ENV_ID': 'MountainCar-v0', 'FINETUNE_STEPS': args.steps, 'EVAL_INTERVAL': EVERY}
-    first_start = VALIDATION_SEED + VALIDATION_SEEDS - STARTS      # studies.fixed_starts
     values, trained = [], 0
     try:
         for k, seed in enumerate(TRAINING_SEEDS):
@@ -75,7 +76,7 @@ def objective(trial, args):
                 return held.held is None                           # held: this seed is measured
             try:
                 peers.run_one(args.algo, seed, EVERY, args.steps, args.action_repeat, args.train_time_limit,
-                              tuned, first_seed=first_start, on_check=on_check)
+                              tuned, first_seed=FIRST_START, episodes=STARTS, on_check=on_check)
             finally:
                 trained += checks[-1][0] if checks else 0      # it stops at a check or the budget
             values.append(held.steps())

@@ -94,7 +94,7 @@ def heldout_mean(model, normalizer, action_repeat, first_seed=HELDOUT_SEED, epis
     return float(returns.mean())
 
 
-def training_envs(zoo, seed, action_repeat, time_limit):
+def training_envs(zoo, seed, action_repeat, time_limit, gamma):
     """The zoo's vector of training envs, each one MountainCar-v0 cut at time_limit env steps,
     its actions held action_repeat env steps (ActionRepeat: info['env_steps'] says how many)."""
     from stable_baselines3.common.env_util import make_vec_env
@@ -104,7 +104,7 @@ def training_envs(zoo, seed, action_repeat, time_limit):
         return ActionRepeat(gym.make('MountainCar-v0', max_episode_steps=time_limit), action_repeat)
     envs = make_vec_env(make, n_envs=zoo['n_envs'], seed=seed)
     if zoo['normalize']:
-        envs = VecNormalize(envs, gamma=zoo['kwargs'].get('gamma', 0.99))
+        envs = VecNormalize(envs, gamma=gamma)       # the agent's gamma
     return envs
 
 
@@ -127,17 +127,15 @@ def agent_flags(zoo, tuned):
 
 
 def run_one(name, seed, every, budget, action_repeat, time_limit, tuned=None,
-            first_seed=HELDOUT_SEED, on_check=None):
+            first_seed=HELDOUT_SEED, episodes=HELDOUT_EPISODES, on_check=None):
     """Trains one agent on one seed, checked every `every` env steps on the held-out starts (or
-    the 1,000 from first_seed on): its (env steps, mean) checks, and its mean at the end of the
+    the episodes from first_seed on): its (env steps, mean) checks, and its mean at the end of the
     budget. tuned: flags in place of the zoo's; on_check(env_steps, mean): False stops training."""
     from stable_baselines3.common.callbacks import BaseCallback
     zoo = ZOO[name]
-    if tuned and 'gamma' in tuned:
-        zoo = {**zoo, 'kwargs': {**zoo['kwargs'], 'gamma': tuned['gamma']}}    # VecNormalize's too
-    envs = training_envs(zoo, seed, action_repeat, time_limit)
-    normalizer = envs if zoo['normalize'] else None
     flags = agent_flags(zoo, tuned or {})
+    envs = training_envs(zoo, seed, action_repeat, time_limit, flags.get('gamma', 0.99))
+    normalizer = envs if zoo['normalize'] else None
     model = agent_class(name)('MlpPolicy', envs, seed=seed, device='cpu', verbose=0, **flags)
     counter, checks = {'env_steps': 0}, []
     if name in ('dqn', 'qrdqn'):
@@ -151,13 +149,14 @@ def run_one(name, seed, every, budget, action_repeat, time_limit, tuned=None,
             counter['env_steps'] += sum(info.get('env_steps', 1) for info in self.locals['infos'])
             going_on = True
             if counter['env_steps'] >= self.next:
-                checks.append((counter['env_steps'], heldout_mean(self.model, normalizer, action_repeat, first_seed)))
+                mean = heldout_mean(self.model, normalizer, action_repeat, first_seed, episodes)
+                checks.append((counter['env_steps'], mean))
                 self.next += every
                 going_on = on_check is None or on_check(*checks[-1]) is not False
             return going_on and counter['env_steps'] < budget
 
     model.learn(total_timesteps=budget, callback=Check())   # agent steps never outrun env steps
-    return checks, heldout_mean(model, normalizer, action_repeat, first_seed)
+    return checks, heldout_mean(model, normalizer, action_repeat, first_seed, episodes)
 
 
 def agent_rows(label, runs, budget):
@@ -207,11 +206,12 @@ def main_benchmark(argv):
         budget = int(max(ZOO[name]['n_timesteps'], args.min_steps) * args.budget_scale)
         runs = recorded_runs(args, name.upper(), seeds)
         for seed in seeds:
-            if seed not in runs:
+            measured = seed not in runs
+            if measured:
                 runs[seed] = run_one(name, seed, args.every, budget, args.action_repeat, args.train_time_limit,
                                      tuned and tuned['best_flags'])
             print('| ' + ' | '.join(agent_rows(name.upper(), {seed: runs[seed]}, budget)[0]) + ' |', flush=True)
-            if args.record:      # after every seed: a run stopped later keeps the seeds it finished
+            if args.record and measured:   # after every seed run: a run stopped later keeps those it finished
                 save_merged(args.record, args, agent_rows(name.upper(), runs, budget),
                             {name.upper(): {str(s): checks for s, (checks, _) in runs.items()}})
         print('| ' + ' | '.join(agent_rows(name.upper(), runs, budget)[-1]) + ' |', flush=True)
@@ -229,11 +229,8 @@ def recorded_options(args):
 def recorded_runs(args, label, seeds):
     """The seeds of this agent that record --record already holds under the same options: a run
     stopped part-way goes on from the seeds it finished, and measures each seed once."""
-    try:
-        old = record.load(args.record) if args.record else None
-    except FileNotFoundError:
-        return {}
-    if not old or old['data']['options'] != recorded_options(args):
+    old = record.load_measured(args.record, recorded_options(args))
+    if not old:
         return {}
     finals = {row[1]: float(row[-1]) for row in old['rows'] if row[0] == label and row[1] != 'median'}
     checks = old['data']['checks'].get(label, {})
@@ -248,11 +245,8 @@ def save_merged(name, args, rows, checks):
     options = recorded_options(args)
     with open(os.path.join(record.RESULTS, f'.{name}.lock'), 'w') as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)          # two processes ending together write one by one
-        try:
-            old = record.load(name)
-        except FileNotFoundError:
-            old = None
-        if old and old.get('data', {}).get('options') == options:
+        old = record.load_measured(name, options)
+        if old:
             mine = {row[0] for row in rows}
             checks = {**{a: c for a, c in old['data']['checks'].items() if a not in mine}, **checks}
             rows = [row for row in old['rows'] if row[0] not in mine] + rows

@@ -70,3 +70,13 @@ def command(script, argv):
 def load(name):
     with open(os.path.join(RESULTS, f'{name}.json'), encoding='utf-8') as f:
         return json.load(f)
+
+
+def load_measured(name, options):
+    """The record NAME where its runs were measured under these options (its data's 'options'),
+    so that a benchmark can go on from it; None where there is no such record (or no NAME)."""
+    try:
+        old = load(name) if name else None
+    except FileNotFoundError:
+        return None
+    return old if old and old.get('data', {}).get('options') == options else None

@@ -431,13 +431,11 @@ def test_the_peer_study_measures_as_reinforces_study_does_from_the_zoos_flags():
     import peer_study
     import peers
     from plumbing import study as studies
-    from plumbing.command_line import VALIDATION_SEEDS
     import crossings
     config = main.parse_flags([])
     assert crossings.HELD_CHECKS == studies.HELD_CHECKS       # the benchmarks' held crossing is the study's
     # the same fixed validation starts and training seeds as REINFORCE's study
-    assert (peer_study.VALIDATION_SEED + VALIDATION_SEEDS - peer_study.STARTS,
-            peer_study.STARTS) == studies.fixed_starts(config)
+    assert (peer_study.FIRST_START, peer_study.STARTS) == studies.fixed_starts(config)
     assert list(peer_study.TRAINING_SEEDS) == [config['FINETUNE_SEED'] + k for k in range(config['FINETUNE_SEEDS'])]
     # its first trial is the zoo's flags, each inside the space the study searches
     for algo, space in peer_study.SEARCH_SPACES.items():

@@ -307,31 +307,28 @@ def test_a_trial_whose_seeds_did_not_all_stop_cannot_win(tiny, tmp_path):
     assert studies.best_trial(study).number == fast_but_unsolved
 
 
-def test_a_study_of_the_older_objective_is_refused_untouched(tmp_path):
-    storage = tmp_path / 'study.log'
-    optuna.create_study(study_name='reinforce', storage=make_storage(str(storage)), direction='maximize')
+def refused_untouched(tmp_path, storage, why):
+    """FINETUNE=True on the study in storage: exit 2, one line saying why, the journal as it was."""
     journal = storage.read_bytes()
     result = main_in_process(['FINETUNE=True', 'TRAIN=False', f'STORAGE={storage}'], tmp_path)
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
         f"main.py: error: STUDY_NAME=reinforce: the study of that name in STORAGE={storage} "
-        "maximizes a score (the greedy mean return of an older objective); choose another "
-        "STUDY_NAME or STORAGE"]
+        f"{why}; choose another STUDY_NAME or STORAGE"]
     assert storage.read_bytes() == journal
+
+
+def test_a_study_of_the_older_objective_is_refused_untouched(tmp_path):
+    storage = tmp_path / 'study.log'
+    optuna.create_study(study_name='reinforce', storage=make_storage(str(storage)), direction='maximize')
+    refused_untouched(tmp_path, storage, "maximizes a score (the greedy mean return of an older objective)")
 
 
 def test_a_study_of_the_first_crossing_is_refused_untouched(tmp_path):
     storage = tmp_path / 'study.log'
     study = optuna.create_study(study_name='reinforce', storage=make_storage(str(storage)), direction='minimize')
     study.add_trial(optuna.trial.create_trial(value=70_000.0))     # its trials scored the first crossing
-    journal = storage.read_bytes()
-    result = main_in_process(['FINETUNE=True', 'TRAIN=False', f'STORAGE={storage}'], tmp_path)
-    assert result.returncode == 2
-    assert result.stderr.strip().splitlines() == [
-        f"main.py: error: STUDY_NAME=reinforce: the study of that name in STORAGE={storage} "
-        "scores another measure (the first crossing of an older objective); choose another "
-        "STUDY_NAME or STORAGE"]
-    assert storage.read_bytes() == journal
+    refused_untouched(tmp_path, storage, "scores another measure (the first crossing of an older objective)")
 
 
 def test_the_shipped_params_are_the_best_trial_of_the_shipped_study():
