@@ -7,8 +7,9 @@ One panel a condition: the zoo's (an action every env step, 200-step training ep
 REINFORCE's (each action held for 8 env steps, training episodes cut at 2,000). For each agent,
 the median over its seeds of the held-out mean at each check (the k-th check of every seed
 together: each comes at the first step past k x 10,000 env steps), and the range of the seeds
-shaded. The records: peers.py's (`peers-zoo`, `peers-reinforce-conditions`) and first_threshold.py
---until's (`first_threshold-held-peers-conditions`, `first_threshold-held`).
+shaded. The records: peers.py's (`peers-zoo`, `peers-reinforce-conditions`, and the tuned DQN's
+`peers-tuned-reinforce-conditions`) and first_threshold.py --until's
+(`first_threshold-held-peers-conditions`, `first_threshold-held`).
 """
 import argparse
 import os
@@ -24,7 +25,8 @@ THRESHOLD = -110.0
 PANELS = [("the zoo's conditions: an action every env step, 200-step training episodes",
            ['peers-zoo', 'first_threshold-held-peers-conditions']),
           ("REINFORCE's conditions: each action held 8 env steps, training episodes cut at 2,000",
-           ['peers-reinforce-conditions', 'first_threshold-held'])]
+           ['peers-reinforce-conditions', 'first_threshold-held', 'peers-tuned-reinforce-conditions'])]
+TUNED = 'tuned'     # a record whose name says so holds agents with a study's flags: labelled apart
 
 
 def band(runs):
@@ -51,7 +53,7 @@ def agents(names):
         except FileNotFoundError:
             continue
         for agent, by_seed in checks.items():
-            found[agent] = list(by_seed.values())
+            found[f"{agent} {TUNED}" if TUNED in name else agent] = list(by_seed.values())
     return found
 
 
@@ -67,8 +69,9 @@ def draw(path, panels=PANELS):
     for ax, (title, names) in zip(np.atleast_1d(axes), panels):
         for agent, runs in agents(names).items():
             steps, median, low, high = band(runs)
-            color = COLORS.get(agent, 'grey')       # one colour an agent, in both panels
+            color = COLORS.get(agent.split()[0], 'grey')       # one colour an agent, in both panels
             ax.plot(steps, median, color=color, lw=2.4 if agent == 'REINFORCE' else 1.4,
+                    ls=':' if agent.endswith(TUNED) else '-',
                     label=f"{agent} ({len(runs)} seeds)")
             ax.fill_between(steps, low, high, color=color, alpha=0.12)
         ax.axhline(THRESHOLD, color='k', ls='--', lw=0.8)

@@ -87,6 +87,8 @@ def test_the_picture_is_drawn_from_the_records(tmp_path, monkeypatch):
     checks = {'0': as_checks([-150, -120, -105]), '1': as_checks([-160, -111, -108])}
     record.save('a', 'python x', ['agent'], [['DQN']], data={'checks': {'DQN': checks}})
     record.save('b', 'python y', ['seed'], [['0']], data={'checks': {'REINFORCE': checks}})
+    record.save('a-tuned', 'python z', ['agent'], [['DQN']], data={'checks': {'DQN': checks}})
     assert set(peers_picture.agents(['a', 'b', 'missing'])) == {'DQN', 'REINFORCE'}
-    peers_picture.draw(str(tmp_path / 'peers.png'), [('one', ['a']), ('two', ['b'])])
+    assert set(peers_picture.agents(['a', 'a-tuned'])) == {'DQN', 'DQN tuned'}    # both kept, apart
+    peers_picture.draw(str(tmp_path / 'peers.png'), [('one', ['a', 'a-tuned']), ('two', ['b'])])
     assert (tmp_path / 'peers.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
