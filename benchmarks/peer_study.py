@@ -45,7 +45,9 @@ SEARCH_SPACES = {
     'dqn': {'learning_rate': (1e-4, 1e-2), 'batch_size': [32, 64, 128, 256],
             'buffer_size': [10_000, 50_000, 100_000], 'learning_starts': [0, 1000, 10_000],
             'gamma': [0.95, 0.98, 0.99, 0.995, 0.999], 'target_update_interval': [1, 600, 1000, 5000],
-            'train_freq': [1, 4, 8, 16], 'gradient_steps': [1, 2, 4, 8],
+            # at most one gradient step an action (the zoo's: one per two): with eight an action
+            # (train_freq 1) one trial of this study took hours on 2 cores
+            'train_freq': [8, 16, 32], 'gradient_steps': [1, 2, 4, 8],
             'exploration_fraction': (0.05, 0.5), 'exploration_final_eps': (0.01, 0.2),
             'net_arch': ['64,64', '256,256']},
 }
