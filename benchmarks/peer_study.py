@@ -11,9 +11,10 @@ Each trial trains the agent (peers.py's: the zoo's vector of envs and normalizat
 conditions given) on each training seed for at most --steps env steps, a check every 10,000, and
 stops a seed once its crossing held. The first trial is the zoo's flags. Unlike REINFORCE's study
 there is no stop rule to confirm (the agents have none), so no constraint: the trial's value alone
-decides. The study lives in --storage (a journal file: a rerun continues it); --record NAME writes
-its summary (trials, what the pruner stopped, the env steps of training of every trial together:
-the tuning budget) and the best flags, which `peers.py --tuned NAME` measures on SEED=0..4 and
+decides. The study lives in --storage (a journal file: a rerun continues it, and runs again a trial
+its stopped worker left unfinished); --record NAME writes its summary (trials, what the pruner
+stopped, the env steps of training of every trial measured together: the tuning budget) and the
+best flags, which `peers.py --tuned NAME` measures on SEED=0..4 and
 the held-out starts, where nobody tuned.
 """
 import argparse
@@ -21,6 +22,7 @@ import os
 import sys
 
 import optuna
+from optuna.trial import TrialState
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [HERE, os.path.join(HERE, '..')]
@@ -34,6 +36,7 @@ CONFIG = main.parse_flags([])
 TRAINING_SEEDS = range(CONFIG['FINETUNE_SEED'], CONFIG['FINETUNE_SEED'] + CONFIG['FINETUNE_SEEDS'])
 FIRST_START, STARTS = studies.fixed_starts(CONFIG)
 EVERY = 10_000
+HEARTBEAT_SECONDS = 600     # a trial silent this long was lost with its worker (checks come every few seconds)
 
 # (low, high): drawn on a log scale; a list: the values to try. The zoo's flags lie inside.
 SEARCH_SPACES = {
@@ -88,13 +91,17 @@ def objective(trial, args):
     return sum(values) / len(values)
 
 
+def measured_trials(study):
+    """The trials that ran to their end or were pruned (a lost trial, FAIL, runs again)."""
+    return [t for t in study.trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
+
+
 def summary_rows(study):
-    trials = [t for t in study.trials if t.state.is_finished()]
-    states = {s: sum(t.state == s for t in trials) for s in optuna.trial.TrialState}
+    trials = measured_trials(study)
+    states = {s: sum(t.state == s for t in trials) for s in TrialState}
     best = study.best_trial
     return [['trials', str(len(trials))],
-            ['complete, pruned, failed', f"{states[optuna.trial.TrialState.COMPLETE]}, "
-                                         f"{states[optuna.trial.TrialState.PRUNED]}, {states[optuna.trial.TrialState.FAIL]}"],
+            ['complete, pruned', f"{states[TrialState.COMPLETE]}, {states[TrialState.PRUNED]}"],
             ['env steps of training, every trial together (the tuning budget)',
              f"{sum(t.user_attrs.get('env_steps', 0) for t in trials):,}"],
             ["the zoo's flags (trial 0): mean env steps to a held -110", f"{trials[0].value:,.0f}"
@@ -121,10 +128,12 @@ def main_study(argv):
                                 pruner=studies.make_pruner({'FINETUNE_STEPS': args.steps}))
     if not study.trials:
         study.enqueue_trial(ZOO_VALUES[args.algo])
+    studies.rerun_lost_trials(study, HEARTBEAT_SECONDS)     # a study stopped part-way goes on
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    left = args.trials - sum(t.state.is_finished() for t in study.trials)
+    left = args.trials - len(measured_trials(study))
     study.optimize(lambda trial: objective(trial, args), n_trials=max(0, left),
-                   callbacks=[lambda s, t: print(f"trial {t.number}: {t.state.name.lower()}, "
+                   callbacks=[lambda s, t: studies.rerun_lost_trials(s, HEARTBEAT_SECONDS),
+                              lambda s, t: print(f"trial {t.number}: {t.state.name.lower()}, "
                                                  f"{t.value if t.value is None else round(t.value):}", flush=True)])
     rows = summary_rows(study)
     for row in rows:
