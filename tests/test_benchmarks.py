@@ -447,3 +447,22 @@ def test_the_peer_study_measures_as_reinforces_study_does_from_the_zoos_flags():
         assert peers.agent_flags(peers.ZOO[algo], {'net_arch': zoo['net_arch']})['policy_kwargs']['net_arch'] == arch
         for name, values in space.items():
             assert zoo[name] in values if isinstance(values, list) else values[0] <= zoo[name] <= values[1]
+
+
+def test_the_conditions_study_keeps_the_flags_given_out_of_its_search(tmp_path):
+    import optuna
+    import conditions_study
+    storage, params = tmp_path / 'study.log', tmp_path / 'params.pkl'
+    argv = [*TINY, 'ACTION_REPEAT=2', 'TRAIN_TIME_LIMIT=300', 'FINETUNE_TRIALS=2', 'FINETUNE_STEPS=2000',
+            'FINETUNE_SEEDS=1', 'THREADS=1', f'STORAGE={storage}', f'PARAMS_PATH={params}']
+    assert conditions_study.fixed_flags(argv) == {'ACTION_REPEAT', 'TRAIN_TIME_LIMIT', 'NUM_ENVS', 'EPISODES_PER_UPDATE'}
+    with contextlib.redirect_stdout(io.StringIO()):
+        best = conditions_study.run(argv)
+    study = optuna.load_study(study_name='reinforce', storage=optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(str(storage))))
+    assert len(study.trials) == 2
+    fixed = conditions_study.fixed_flags(argv)
+    for trial in study.trials:     # every trial ran under the conditions given, none tuned them
+        assert set(trial.params) == set(main.Optimizer.SEARCH_SPACE) - fixed
+    config = main.parse_flags(argv)
+    assert set(main.load_params(str(params), config)) == set(best) == set(study.trials[0].params)
