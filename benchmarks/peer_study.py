@@ -132,8 +132,12 @@ def main_study(argv):
     studies.rerun_lost_trials(study, HEARTBEAT_SECONDS)     # a study stopped part-way goes on
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     left = args.trials - len(measured_trials(study))
+
+    def stop_when_full(s, t):      # --trials counts every worker's trials
+        if len(measured_trials(s)) >= args.trials:
+            s.stop()
     study.optimize(lambda trial: objective(trial, args), n_trials=max(0, left),
-                   callbacks=[lambda s, t: studies.rerun_lost_trials(s, HEARTBEAT_SECONDS),
+                   callbacks=[lambda s, t: studies.rerun_lost_trials(s, HEARTBEAT_SECONDS), stop_when_full,
                               lambda s, t: print(f"trial {t.number}: {t.state.name.lower()}, "
                                                  f"{t.value if t.value is None else round(t.value):}", flush=True)])
     rows = summary_rows(study)
