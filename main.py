@@ -103,7 +103,7 @@ CONFIRM_EPISODES = 1000       # greedy episodes, on fresh seeds, that must confi
 EVAL_INTERVAL = 50_000        # evaluate (and print a line) every this many env steps
 EVAL_EPISODES = 100           # greedy episodes in each evaluation, on seeds never trained on
 EVAL_GIVE_UP = True           # True: an evaluation ends once it can no longer pass (same verdict)
-VALIDATION_SEED = 1_000_000   # first seed of the evaluations' range (the study's starts: its last)
+VALIDATION_SEED = 1_000_000   # first seed of the evaluations' range (the study's: its last 1,000)
 TEST_SEED = 2_000_000         # first seed of the final evaluation of a run
 MODEL_PATH = 'model/model.pth'  # checkpoint written by training, read by TRAIN=False and RESUME
 RESUME = False                # True: continue training from the checkpoint at MODEL_PATH
@@ -142,7 +142,8 @@ VARIANTS = {
     ('ENV_ID', 'MountainCarContinuous-v0'): {
         **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 1), 'STOP_RETURN': (-100.0, 93.0),
         'CONFIRM_EPISODES': (1000, 500), 'EVAL_GIVE_UP': (True, False)},
-    # the LSTM: smaller steps, more entropy, bigger batches; a stop at -105 (500 episodes), a 20 min cap
+    # the LSTM: smaller steps, more entropy than FOUR_ENVS_HOLDING_4's, bigger batches; a stop at
+    # -105 (500 episodes), a 20 min cap
     ('POLICY', 'lstm'): {**FOUR_ENVS_HOLDING_4, 'LEARNING_RATE': (2.69e-3, 6e-4),
                          'ENTROPY_COEF': (0.0421, 0.02), 'EPISODES_PER_UPDATE': (8, 16),
                          'UPDATE_STEPS': (256, 4096), 'STOP_RETURN': (-100.0, -105.0),
@@ -474,8 +475,8 @@ def average_into(average, network, weight):
 
 class REINFORCE:
     """4.3: Monte-Carlo policy gradient (Williams, 1992), with a learned baseline. An update takes
-    the episodes finished since the last (EPISODES_PER_UPDATE or more, fewer once they hold
-    UPDATE_STEPS) and one Adam step, its gradient's norm clipped to MAX_GRAD_NORM, on the loss
+    the episodes finished since the last (EPISODES_PER_UPDATE, fewer once they hold UPDATE_STEPS:
+    with the defaults always the latter), one Adam step (norm clipped to MAX_GRAD_NORM) on the loss
         loss = -mean_t[log pi(a_t|s_t) A_t] - ENTROPY_COEF mean_t H(pi(.|s_t)),  A_t = (D_t - mean D)
         / (std D + 1e-8),  D_t = G_t - V(s_t) RETURN_SCALE,  G_t = r_t + gamma^k G_{t+1}  (G_T: 0 at
         the goal, V(s_T) RETURN_SCALE at a cut; A_t = 0 in a batch without a success),
@@ -505,8 +506,8 @@ class REINFORCE:
     def train(self, max_episodes, max_env_steps, max_seconds, save_model=True, quiet=False,
               on_evaluation=None, log=None):
         """Collect, update, evaluate, stop: until STOP_RETURN is confirmed or a budget is spent;
-        returns the evaluations (the article: the mean training reward). A line, a log row and a
-        checkpoint with each evaluation (TrainingRun: lines, log, checkpoints, Ctrl-C)."""
+        returns the evaluations (the article: the mean training reward). A log row per update; a
+        line and a checkpoint with each evaluation (TrainingRun: lines, log, checkpoints, Ctrl-C)."""
         config, interval = self.config, self.config['EVAL_INTERVAL']
         # at the first update past each multiple of EVAL_INTERVAL env steps, whatever the batch size
         next_evaluation = (self.env_steps // interval + 1) * interval
