@@ -91,13 +91,8 @@ def objective(trial, args):
     return sum(values) / len(values)
 
 
-def measured_trials(study):
-    """The trials that ran to their end or were pruned (a lost trial, FAIL, runs again)."""
-    return [t for t in study.trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
-
-
 def summary_rows(study):
-    trials = measured_trials(study)
+    trials = studies.finished_trials(study)
     states = {s: sum(t.state == s for t in trials) for s in TrialState}
     best = study.best_trial
     return [['trials', str(len(trials))],
@@ -131,10 +126,10 @@ def main_study(argv):
         study.enqueue_trial(ZOO_VALUES[args.algo])
     studies.rerun_lost_trials(study, HEARTBEAT_SECONDS)     # a study stopped part-way goes on
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    left = args.trials - len(measured_trials(study))
+    left = args.trials - len(studies.finished_trials(study))
 
     def stop_when_full(s, t):      # --trials counts every worker's trials
-        if len(measured_trials(s)) >= args.trials:
+        if len(studies.finished_trials(s)) >= args.trials:
             s.stop()
     study.optimize(lambda trial: objective(trial, args), n_trials=max(0, left),
                    callbacks=[lambda s, t: studies.rerun_lost_trials(s, HEARTBEAT_SECONDS), stop_when_full,
