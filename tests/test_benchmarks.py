@@ -294,7 +294,9 @@ def test_busy_machine_times_a_run_alone_and_beside_a_busy_process(tmp_path, monk
     [row] = record.load('x')['rows']
     network, wait, alone, busy, ratio, steps = row
     assert (network, wait) == ('mlp', 'PASSIVE') and float(alone) > 0 and float(busy) > 0
-    assert ratio == f"{float(busy) / float(alone):.2f}x" or abs(float(ratio[:-1]) - float(busy) / float(alone)) < 0.02
+    # the ratio is of the unrounded seconds: it lies between the ratios the rounding allows
+    low, high = (float(busy) - 0.05) / (float(alone) + 0.05), (float(busy) + 0.05) / (float(alone) - 0.05)
+    assert ratio.endswith('x') and low - 0.005 <= float(ratio[:-1]) <= high + 0.005
     assert int(steps.replace(',', '')) >= 2000                  # the same run both times (checked there)
     assert list((tmp_path / 'run').iterdir()) == []
 
