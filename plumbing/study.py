@@ -35,9 +35,9 @@ def make_pruner(config):
     more than the median of the completed trials' at the same step. Median rather than
     successive halving: every trial reports at the same steps, which is what the median rule
     compares, and it needs no resource schedule. No pruning before 5 trials have completed (a
-    median of fewer is noise), nor in a trial's first FINETUNE_STEPS / 20 env steps (where every
-    policy still scores -200)."""
-    return optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=config['FINETUNE_STEPS'] // 20)
+    median of fewer is noise), nor in the first quarter of each seed's run (see
+    report_evaluation)."""
+    return optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=0)
 
 
 def open_study(config, pruner, search_space):
@@ -142,6 +142,7 @@ def run_until_full(study, objective, n_trials, config):
           + (f"; trials {running} are still running in other workers" if running else ""))
 
 
+PRUNE_FROM = 1 / 4   # the share of each seed's FINETUNE_STEPS before its checks go to the pruner
 HELD_CHECKS = 5     # the checks after a crossing that must score the threshold too (50,000 env steps)
 OBJECTIVE = 'the first held crossing'    # the study's user attribute: a study of another is refused
 
@@ -226,17 +227,22 @@ def record_seeds(trial, seeds, config):
 
 def report_evaluation(trial, seed_index, value, env_steps, config):
     """Hands a trial's value at env_steps of its seed seed_index to the pruner, which stops the
-    trial if it is behind, and beats the trial's heartbeat (see rerun_lost_trials). Its step is
+    trial if it is behind, and beats the trial's heartbeat (see rerun_lost_trials). Nothing is
+    handed over in a seed's first PRUNE_FROM of FINETUNE_STEPS: the points to go are the worst
+    of six checks, which say little before a policy has had the time to hold (a quarter of
+    600,000 is 150,000 env steps: a run that holds from 100,000, the bar, has shown it). Its step is
     the env steps after the trial's earlier seeds' FINETUNE_STEPS, rounded down to EVAL_INTERVAL
     so that trials of all batch sizes compare at one step. A trial's last evaluation can share its
     step with the one before it: Optuna keeps the first value and warns of the second, as it
     should here."""
+    trial.set_user_attr('heartbeat', time.time())
+    if env_steps < config['FINETUNE_STEPS'] * PRUNE_FROM:
+        return
     interval = config['EVAL_INTERVAL']
     step = seed_index * config['FINETUNE_STEPS'] + env_steps // interval * interval
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
         trial.report(value, step)
-    trial.set_user_attr('heartbeat', time.time())
     if trial.should_prune():
         raise optuna.TrialPruned(f"pruned at step {step:,}")
 

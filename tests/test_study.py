@@ -248,9 +248,9 @@ def test_the_measure_is_the_env_steps_to_a_crossing_that_holds_censored_by_the_d
         def __init__(self, stopped):
             self.history, self.env_steps = [{'solved': stopped}], 0
 
-    def race(scores, stopped=False):
+    def race(scores, stopped=False, seed_index=0):
         trial = study.ask()
-        held = studies.HeldCrossing(trial, 0, config, iter(scores + [-150.0]).__next__)
+        held = studies.HeldCrossing(trial, seed_index, config, iter(scores + [-150.0]).__next__)
         for k, _ in enumerate(scores):
             held.on_evaluation({'env_steps': 10_000 * (k + 1) + 37})
         steps = held.result(Run(stopped))['steps']
@@ -259,9 +259,11 @@ def test_the_measure_is_the_env_steps_to_a_crossing_that_holds_censored_by_the_d
     steps, reported = race([-200.0, -108.0, -109.0, -120.0, -105.0, -104.0, -110.0, -103.0, -106.0, -101.0])
     assert steps == 50_037
     # points to go: the worst shortfall of the last six checks (unmade ones -200: 90 points short),
-    # the least so far, 0 once six in a row scored -110 or better
-    assert reported == {10_000: 90.0, 20_000: 90.0, 30_000: 90.0, 40_000: 90.0, 50_000: 90.0,
+    # the least so far, 0 once six in a row scored -110 or better; none go to the pruner in the
+    # first quarter of each seed's FINETUNE_STEPS (25,000 here), a later seed's counted on from its start
+    assert reported == {30_000: 90.0, 40_000: 90.0, 50_000: 90.0,
                         60_000: 90.0, 70_000: 10.0, 80_000: 10.0, 90_000: 10.0, 100_000: 0.0}
+    assert sorted(race([-200.0] * 4, seed_index=2)[1]) == [230_000, 240_000]
     # a run that stopped at a confirmed STOP_RETURN holds from the start of its last streak
     assert race([-200.0, -108.0, -120.0, -105.0, -103.0], stopped=True)[0] == 40_037
     # none held and no stop: the budget and a share of it for the closest six came, 10 of 90 points
