@@ -180,7 +180,7 @@ def main_benchmark(argv):
     medians = '--medians' in argv
     argv = [arg for arg in argv if arg != '--medians']
     # ROWS=0,3,...: some of the variants, by their place in VARIANTS
-    options, argv = measure_options(argv)
+    options, argv = measure_options(argv, __doc__)
     chosen, argv = int_list_arg(argv, 'ROWS', range(len(VARIANTS)))
     seeds, extra = int_list_arg(argv, 'SEEDS', [0])
     if medians:

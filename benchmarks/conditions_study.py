@@ -37,6 +37,9 @@ def fixed_flags(argv):
 
 
 def run(argv):
+    if '-h' in argv or '--help' in argv:
+        print(__doc__.strip() + "\n\nNAME=value arguments are main.py's flags (python main.py --help)")
+        return 0
     config = main.parse_flags(argv)
     fixed = fixed_flags(argv)
     device, why = main.choose_device(config['DEVICE'], config['POLICY'])

@@ -6,6 +6,7 @@
 mean return over the 1,000 held-out starts on MountainCar-v0 (choosing every step, and holding
 each action for 2, 4 and 8 steps: ACTION_REPEAT) and on MountainCarContinuous-v0.
 """
+import argparse
 import os
 import sys
 
@@ -39,7 +40,9 @@ def heldout_score(env_id, continuous, action_repeat=1):
 
 def main_benchmark(argv):
     """Prints each score; with --record NAME, writes them as the table of that record."""
-    record_name = argv[argv.index('--record') + 1] if '--record' in argv else None
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--record', metavar='NAME', help='write the scores to benchmarks/results/NAME.json')
+    record_name = parser.parse_args(argv).record
     runs = [('MountainCar-v0', False, k) for k in (1, 2, 4, 8)] + [('MountainCarContinuous-v0', True, 1)]
     rows = []
     for env_id, continuous, k in runs:

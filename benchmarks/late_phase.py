@@ -52,9 +52,13 @@ def late_phase_trainer(change):
 
 
 if __name__ == '__main__':
+    usage = (f"usage: python benchmarks/late_phase.py VARIANT [SEEDS=...] [NAME=value ...]; "
+             f"VARIANT is one of {', '.join(VARIANTS)}")
+    if sys.argv[1:2] in (['-h'], ['--help']):
+        print(usage)
+        sys.exit(0)
     if len(sys.argv) < 2 or sys.argv[1] not in VARIANTS:
-        sys.exit(f"usage: python benchmarks/late_phase.py VARIANT [SEEDS=...] [NAME=value ...]; "
-                 f"VARIANT is one of {', '.join(VARIANTS)}")
+        sys.exit(usage)
     trainer, main.REINFORCE = main.REINFORCE, late_phase_trainer(VARIANTS[sys.argv[1]])   # build_trainer makes it
     try:
         main_benchmark(sys.argv[2:], script=f'late_phase.py {sys.argv[1]}')

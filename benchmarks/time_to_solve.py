@@ -68,15 +68,16 @@ def int_list_arg(argv, name, default):
     return values, rest
 
 
-def measure_options(argv):
+def measure_options(argv, doc=__doc__):
     """--heldout N (the held-out starts, 1,000), --starts N (the first one's seed, 3,000,000),
     --raw-steps N (each timing of the raw env, 200,000) and --record NAME (write the table to
-    benchmarks/results/NAME.json), and the rest of argv."""
-    parser = argparse.ArgumentParser(add_help=False)
-    parser.add_argument('--heldout', type=int, default=HELDOUT_EPISODES)
-    parser.add_argument('--starts', type=int, default=HELDOUT_SEED)
-    parser.add_argument('--raw-steps', type=int, default=RAW_STEPS)
-    parser.add_argument('--record', metavar='NAME')
+    benchmarks/results/NAME.json), and the rest of argv; --help prints doc and them."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="NAME=value arguments are main.py's flags (python main.py --help)")
+    parser.add_argument('--heldout', type=int, default=HELDOUT_EPISODES, help='held-out starts')
+    parser.add_argument('--starts', type=int, default=HELDOUT_SEED, help="the first start's seed")
+    parser.add_argument('--raw-steps', type=int, default=RAW_STEPS, help='steps of each timing of the raw env')
+    parser.add_argument('--record', metavar='NAME', help='write the table to benchmarks/results/NAME.json')
     return parser.parse_known_args(argv)
 
 

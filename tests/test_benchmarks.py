@@ -284,6 +284,18 @@ def test_each_benchmark_records_the_table_of_its_section(tmp_path, monkeypatch, 
             assert shape(row[0] for row in new['rows']) == shape(row[0] for row in shipped['rows'])
 
 
+SCRIPTS = sorted(name for name in os.listdir(os.path.join(ROOT, 'benchmarks'))
+                 if name.endswith('.py') and "__name__ == '__main__'" in open(os.path.join(ROOT, 'benchmarks', name)).read())
+
+
+@pytest.mark.parametrize('name', SCRIPTS)
+def test_every_benchmark_answers_help_with_its_usage_and_runs_nothing(name, tmp_path):
+    out = run_benchmark(name, ['--help'], tmp_path)
+    assert out.returncode == 0 and 'Traceback' not in out.stderr, out.stderr
+    assert 'usage' in out.stdout.lower() or 'python benchmarks/' in out.stdout
+    assert list(tmp_path.iterdir()) == []          # nothing was measured, nothing written
+
+
 def test_busy_machine_times_a_run_alone_and_beside_a_busy_process(tmp_path, monkeypatch):
     import record
     monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
