@@ -67,6 +67,7 @@ def suggest(trial, space):
 
 
 def objective(trial, args):
+    studies.refuse_past_the_budget(trial, args.trials)
     tuned = suggest(trial, SEARCH_SPACES[args.algo])
     measure = {'ENV_ID': 'MountainCar-v0', 'FINETUNE_STEPS': args.steps, 'EVAL_INTERVAL': EVERY}
     values, trained = [], 0
@@ -124,17 +125,11 @@ def main_study(argv):
     study.sampler = optuna.samplers.TPESampler(seed=len(study.trials))
     if not study.trials:
         study.enqueue_trial(ZOO_VALUES[args.algo])
-    studies.rerun_lost_trials(study, HEARTBEAT_SECONDS)     # a study stopped part-way goes on
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    left = args.trials - len(studies.finished_trials(study))
-
-    def stop_when_full(s, t):      # --trials counts every worker's trials
-        if len(studies.finished_trials(s)) >= args.trials:
-            s.stop()
-    study.optimize(lambda trial: objective(trial, args), n_trials=max(0, left),
-                   callbacks=[lambda s, t: studies.rerun_lost_trials(s, HEARTBEAT_SECONDS), stop_when_full,
-                              lambda s, t: print(f"trial {t.number}: {t.state.name.lower()}, "
-                                                 f"{t.value if t.value is None else round(t.value):}", flush=True)])
+    # REINFORCE's study loop: every worker's trials count toward --trials, a lost trial runs again
+    loop = {'STUDY_NAME': args.algo, 'STORAGE': storage, 'FINETUNE_SEEDS': len(TRAINING_SEEDS),
+            'FINETUNE_STEPS': args.steps, 'HEARTBEAT_SECONDS': HEARTBEAT_SECONDS}
+    studies.run_until_full(study, lambda trial: objective(trial, args), args.trials, loop)
     rows = summary_rows(study)
     for row in rows:
         print(f"{row[0]}: {row[1]}")

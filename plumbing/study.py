@@ -337,8 +337,8 @@ def outcome(trial):
     said = [f"stopped at {e['env_steps']:,}" if e['stopped'] else f"{e['score']:.1f} at {e['env_steps']:,}"
             for e in trial.user_attrs.get('ends', [])]
     return (f"{trial.value:,.0f} env steps to a held threshold (mean of "
-            f"{', '.join(f'{s:,.0f}' for s in trial.user_attrs.get('steps', []))}); "
-            f"ends: {', '.join(said)}")
+            f"{', '.join(f'{s:,.0f}' for s in trial.user_attrs.get('steps', []))})"
+            + (f"; ends: {', '.join(said)}" if said else ""))
 
 
 def best_trial(study):
