@@ -18,6 +18,7 @@ import optuna
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [HERE, os.path.join(HERE, '..')]
 import record  # noqa: E402
+from plumbing.command_line import format_flags  # noqa: E402
 from plumbing.study import OBJECTIVE, best_trial, counted_trials, make_storage  # noqa: E402
 
 
@@ -66,9 +67,23 @@ def summary(study):
     for trial in trials:
         if trial.user_attrs.get('the flags as given') and trial.state.name == 'COMPLETE':
             rows += trial_rows(study, 'the flags as given', trial)
-    hand = [str(t.number) for t in trials if t.user_attrs.get('tried by hand')]
-    rows.append(['trials queued by hand', ', '.join(hand) or 'none'])
+    hand = [t for t in trials if t.user_attrs.get('tried by hand')]
+    rows.append(['trials queued by hand', ', '.join(str(t.number) for t in hand) or 'none'])
+    given = next((t.params for t in trials if t.user_attrs.get('the flags as given')), {})
+    for trial in hand:
+        rows += hand_queued_rows(study, trial, given)
     return rows
+
+
+def hand_queued_rows(study, trial, given):
+    """A trial queued by hand: the flags where it differs from the flags as given, and what it
+    scored (or where it was pruned)."""
+    label = f"trial {trial.number}, queued by hand"
+    changed = {name: value for name, value in trial.params.items() if given.get(name) != value}
+    rows = [[f"{label}: its flags unlike the flags as given", format_flags(changed) or 'none']]
+    if trial.state.name == 'PRUNED':
+        return rows + [[f"{label}: pruned at env step", f"{max(trial.intermediate_values, default=0):,}"]]
+    return rows + trial_rows(study, label, trial)[1:]
 
 
 def main_benchmark(argv):
