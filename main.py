@@ -137,10 +137,13 @@ FOUR_ENVS_HOLDING_4 = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.9964), 'LEARNING_RATE':
                        'POLICY_AVERAGE': (0.603, 0.61), 'UPDATE_STEPS': (256, 1024),
                        'TRAIN_TIME_LIMIT': (2_000, 10_000), 'ACTION_REPEAT': (8, 4)}
 VARIANTS = {
-    # the Gaussian: its rewards are not all -1 (an energy cost, +100 at the flag), so no
-    # evaluation may give up; it stops at a confirmed 93, above the env's threshold of 90
+    # the Gaussian: its rewards are not all -1 (an energy cost, +100 at the flag), so no evaluation
+    # may give up; a stop at a confirmed 95 (the env's threshold: 90). Noise costs energy: with a
+    # wide sigma and an entropy bonus it learns full thrust, robust to noise (~93); a narrow one,
+    # held 2 steps to explore, slow steps and gamma ~1 (the score is undiscounted) keep a gentle push
     ('ENV_ID', 'MountainCarContinuous-v0'): {
-        **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 1), 'STOP_RETURN': (-100.0, 93.0),
+        **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 2), 'STOP_RETURN': (-100.0, 95.0), 'INIT_STD': (1.0, 0.5),
+        'ENTROPY_COEF': (0.0421, 0.001), 'GAMMA': (0.9971, 0.9999), 'LEARNING_RATE': (2.69e-3, 5e-4),
         'CONFIRM_EPISODES': (1000, 500), 'EVAL_GIVE_UP': (True, False)},
     # the LSTM: smaller steps, more entropy than FOUR_ENVS_HOLDING_4's, bigger batches; a stop at
     # -105 (500 episodes), a 20 min cap
