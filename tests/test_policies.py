@@ -78,7 +78,9 @@ def test_continuous_actions_are_recorded_as_sampled_and_clipped_for_the_env():
     rewards = np.concatenate([e.rewards for e in episodes])
     assert actions.ndim == 2 and actions.shape[1] == 1
     assert np.abs(actions).max() > 1.5           # sigma 5: most samples fall outside [-1, 1]
-    assert rewards[~np.isclose(rewards, 100, atol=1)].min() >= -0.1 - 1e-6  # charged on the clip
+    # charged on the clip: at most 0.1 an env step, for each of the env steps an action is held
+    cost = 0.1 * config['ACTION_REPEAT']
+    assert rewards[~np.isclose(rewards, 100, atol=1)].min() >= -cost - 1e-6
     trainer.envs.close()
 
 
