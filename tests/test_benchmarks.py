@@ -296,6 +296,22 @@ def test_every_benchmark_answers_help_with_its_usage_and_runs_nothing(name, tmp_
     assert list(tmp_path.iterdir()) == []          # nothing was measured, nothing written
 
 
+def test_whole_run_times_main_py_as_a_user_starts_it_and_reads_it_in_raw_env_steps(tmp_path, monkeypatch):
+    import record
+    monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
+    (tmp_path / 'run').mkdir()
+    out = run_benchmark('whole_run.py', ['SEEDS=0,1', '--raw-steps', '2000', '--record', 'x', *TINY,
+                                         'MAX_ENV_STEPS=2000'], tmp_path / 'run')
+    assert out.returncode == 0, out.stderr
+    saved = record.load('x')
+    assert [row[0] for row in saved['rows']] == ['0', '1', 'median']
+    for seed, steps, seconds, raw, whole in saved['rows'][:2]:
+        assert int(steps.replace(',', '')) >= 2000 and float(seconds) > 0
+        # the whole process in raw env steps: its seconds x the raw env's rate before it
+        assert float(whole[:-1]) == pytest.approx(float(seconds) * float(raw.replace(',', '')) / 1e6, abs=0.01)
+    assert list((tmp_path / 'run').iterdir()) == []       # every file of a run in its own folder
+
+
 def test_busy_machine_times_a_run_alone_and_beside_a_busy_process(tmp_path, monkeypatch):
     import record
     monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
