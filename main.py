@@ -6,7 +6,7 @@ Run:   python main.py                      (train, evaluate, save model/model.pt
        python main.py TRAIN=False          (load model/model.pth and evaluate it)
        python main.py FINETUNE=True        (run or join the Optuna study, then train with its best)
 
-A laptop CPU teaches the car to cross the mountain by the Gym criterion (a greedy mean return
+On a 2-core CPU the car learns to cross the mountain by the Gym criterion (a greedy mean return
 >= -110 on the standard 200-step env) in seconds, and stops at a confirmed -100 in under a
 minute. The file follows the article's sections, each a `# %%` cell (a notebook in VS Code,
 PyCharm, Spyder or jupytext). The algorithm, its loop, schedule and stop rule are here, each
@@ -138,9 +138,9 @@ FOUR_ENVS_HOLDING_4 = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.9964), 'LEARNING_RATE':
                        'TRAIN_TIME_LIMIT': (2_000, 10_000), 'ACTION_REPEAT': (8, 4)}
 VARIANTS = {
     # the Gaussian: its rewards are not all -1 (an energy cost, +100 at the flag), so no evaluation
-    # may give up; a stop at a confirmed 95 (the env's threshold: 90). Noise costs energy: with a
-    # wide sigma and an entropy bonus it learns full thrust, robust to noise (~93); a narrow one,
-    # held 2 steps to explore, slow steps and gamma ~1 (the score is undiscounted) keep a gentle push
+    # may give up; a stop at a confirmed 95 (the env's threshold: 90). Noise costs energy: a wide sigma
+    # and an entropy bonus teach full thrust, which noise cannot spoil but scores less; a narrow one
+    # (held 2 steps to explore), a small learning rate and gamma ~1 (an undiscounted score) keep a gentle push
     ('ENV_ID', 'MountainCarContinuous-v0'): {
         **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 2), 'STOP_RETURN': (-100.0, 95.0), 'INIT_STD': (1.0, 0.5),
         'ENTROPY_COEF': (0.0421, 0.001), 'GAMMA': (0.9971, 0.9999), 'LEARNING_RATE': (2.69e-3, 5e-4),
@@ -151,7 +151,7 @@ VARIANTS = {
                          'ENTROPY_COEF': (0.0421, 0.02), 'EPISODES_PER_UPDATE': (8, 16),
                          'UPDATE_STEPS': (256, 4096), 'STOP_RETURN': (-100.0, -105.0),
                          'CONFIRM_EPISODES': (1000, 500), 'MAX_TRAIN_SECONDS': (540.0, 1200.0)},
-    # the CNN: smaller learning rates; a stop at -105 (500 episodes), within 6M env steps on any machine
+    # the CNN: smaller learning rates; a stop at -105 (500 episodes); a budget of env steps, not seconds
     ('POLICY', 'cnn'): {**EIGHT_ENVS, 'LEARNING_RATE': (2.69e-3, 5e-4), 'STOP_RETURN': (-100.0, -105.0),
                         'VALUE_LEARNING_RATE': (8.48e-3, 5e-4), 'CONFIRM_EPISODES': (1000, 500),
                         'MAX_ENV_STEPS': (20_000_000, 6_000_000)},
@@ -404,7 +404,7 @@ def compute_discounted_rewards(rewards, gamma, final_value=0.0):
     episode of T steps, in one backward pass, as 3.2.2 does (the article's 4.3 update_policy summed
     the series afresh at every step, O(T^2)). gamma: GAMMA^ACTION_REPEAT, one held action's (the
     env steps' rewards summed into r_t are not discounted among themselves); final_value: G_T, 0
-    at the goal, V(s_T) RETURN_SCALE at a cut."""
+    at the goal, V(s_T) * RETURN_SCALE at a cut."""
     returns = np.empty(len(rewards), dtype=np.float32)
     cumulative_reward = final_value
     for t in reversed(range(len(rewards))):
@@ -444,10 +444,10 @@ def reinforce_loss(policy_network, observations, actions, advantages, entropy_co
 
 
 def compute_advantages(returns, baseline, normalize):
-    """A_t = G_t - b(s_t), with normalize standardised across the batch (the article did so within
+    """A_t = G_t - b(s_t); with normalize, standardised across the batch (the article did so within
     one episode: with MountainCar's -1 rewards, G_t there says only how many steps were left, early
-    or late, not good or bad). The 1e-8
-    (the article: 1e-9, lost in float32 beside a real std) guards a batch of equal A_t."""
+    or late, not good or bad). The 1e-8 (the article: 1e-9, lost in float32 beside a real std)
+    guards a batch of equal A_t."""
     advantages = returns - baseline
     if normalize and len(advantages) > 1:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
