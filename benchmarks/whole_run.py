@@ -1,5 +1,6 @@
 """The whole run as a user starts it: `python main.py` for each seed, its process timed from start
-to exit (imports, training, the confirmation, the test, the picture and the video).
+to exit (imports, training, the confirmation, the test, the picture and the video), and split
+where its printed lines say: before training, training (to the stop), and after the stop.
 
     python benchmarks/whole_run.py [SEEDS=0,1,2,3,4] [--raw-steps 200000] [--record NAME] [NAME=value ...]
 
@@ -23,23 +24,45 @@ import record  # noqa: E402
 from time_to_solve import RAW_STEPS, int_list_arg, raw_steps_per_second  # noqa: E402
 
 MAIN = os.path.join(HERE, '..', 'main.py')
-COLUMNS = ['seed', 'env steps of training', 'seconds, the whole process', 'raw env steps/s before it',
-           'the whole process in raw env steps']
+COLUMNS = ['seed', 'env steps of training', 'seconds, the whole process', 'before training', 'training',
+           'after the stop', 'raw env steps/s before it', 'the whole process in raw env steps']
 
 
 def whole_run(seed, flags):
-    """Seconds of `python main.py SEED=seed flags...` from start to exit, and its env steps."""
+    """Seconds of `python main.py SEED=seed flags...` from start to exit, split where its lines
+    say (before 'Training on', training to 'Stopping' or, at a budget, 'Saved model', and after),
+    and its env steps."""
     folder = tempfile.mkdtemp(prefix=f'whole_run_{seed}_')
     paths = [f'MODEL_PATH={folder}/model.pth', f'LOG_PATH={folder}/training_log.csv',
              f'CURVE_PATH={folder}/learning_curve.png', f'PICTURE_PATH={folder}/policy.png',
              f'VIDEO_PATH={folder}/video.mp4']
-    start = time.perf_counter()
-    out = subprocess.run([sys.executable, MAIN, f'SEED={seed}', *paths, *flags], cwd=folder,
-                         env={**os.environ, 'SDL_VIDEODRIVER': 'dummy'}, capture_output=True, text=True)
-    seconds = time.perf_counter() - start
-    if out.returncode != 0:
-        sys.exit(f"whole_run.py: python main.py SEED={seed} failed:\n{out.stderr[-2000:]}")
-    return seconds, int(re.search(r'([\d,]+) env steps in ', out.stdout)[1].replace(',', ''))
+    env = {**os.environ, 'SDL_VIDEODRIVER': 'dummy', 'PYTHONUNBUFFERED': '1'}   # each line as printed
+    start, marks, lines = time.perf_counter(), {}, []
+    # stderr to a file: a pipe nobody reads while stdout is read could fill and stall the run
+    with open(os.path.join(folder, 'stderr.txt'), 'w+') as errors, \
+            subprocess.Popen([sys.executable, MAIN, f'SEED={seed}', *paths, *flags], cwd=folder, env=env,
+                             stdout=subprocess.PIPE, stderr=errors, text=True) as run:
+        for line in run.stdout:
+            lines.append(line)
+            for mark in ('Training on', 'Stopping', 'Saved model'):
+                if line.startswith(mark):
+                    marks.setdefault(mark, time.perf_counter() - start)
+        run.wait()
+        seconds = time.perf_counter() - start
+        if run.returncode != 0:
+            errors.seek(0)
+            sys.exit(f"whole_run.py: python main.py SEED={seed} failed:\n{errors.read()[-2000:]}")
+    stopped = marks.get('Stopping', marks['Saved model'])
+    steps = int(re.search(r'([\d,]+) env steps in ', ''.join(lines))[1].replace(',', ''))
+    return {'seconds': seconds, 'steps': steps, 'before': marks['Training on'],
+            'training': stopped - marks['Training on'], 'after': seconds - stopped}
+
+
+def row_cells(run, whole=None):
+    """A row of the table; whole: the raw env steps (a median's is the median of the runs')."""
+    whole = run['seconds'] * run['raw'] if whole is None else whole
+    return [str(run['seed']), f"{run['steps']:,.0f}", f"{run['seconds']:.1f}", f"{run['before']:.1f}",
+            f"{run['training']:.1f}", f"{run['after']:.1f}", f"{run['raw']:,.0f}", f"{whole / 1e6:.2f}M"]
 
 
 def main_benchmark(argv):
@@ -52,19 +75,19 @@ def main_benchmark(argv):
     runs = []
     for seed in seeds:
         raw = raw_steps_per_second(options.raw_steps)
-        seconds, steps = whole_run(seed, flags)
-        runs.append((seed, steps, seconds, raw))
-        print(f"seed {seed}: {steps:,} env steps, {seconds:.1f} s whole, raw env {raw:,.0f} steps/s "
-              f"({seconds * raw / 1e6:.2f}M raw env steps)", flush=True)
-    rows = [[str(seed), f"{steps:,}", f"{seconds:.1f}", f"{raw:,.0f}", f"{seconds * raw / 1e6:.2f}M"]
-            for seed, steps, seconds, raw in runs]
-    rows.append(['median', f"{statistics.median(r[1] for r in runs):,.0f}",
-                 f"{statistics.median(r[2] for r in runs):.1f}", f"{statistics.median(r[3] for r in runs):,.0f}",
-                 f"{statistics.median(r[2] * r[3] for r in runs) / 1e6:.2f}M"])
-    print(f"median: {rows[-1][2]} s whole, {rows[-1][4]} raw env steps")
+        run = {**whole_run(seed, flags), 'seed': seed, 'raw': raw}
+        runs.append(run)
+        print(f"seed {seed}: {run['steps']:,} env steps, {run['seconds']:.1f} s whole ({run['before']:.1f} "
+              f"before training, {run['training']:.1f} training, {run['after']:.1f} after the stop), raw env "
+              f"{raw:,.0f} steps/s ({run['seconds'] * raw / 1e6:.2f}M raw env steps)", flush=True)
+    rows = [row_cells(run) for run in runs]
+    median = {key: statistics.median(run[key] for run in runs)
+              for key in ('steps', 'seconds', 'before', 'training', 'after', 'raw')}
+    median['seed'] = 'median'
+    rows.append(row_cells(median, whole=statistics.median(run['seconds'] * run['raw'] for run in runs)))
+    print(f"median: {rows[-1][2]} s whole, {rows[-1][-1]} raw env steps")
     if options.record:
-        record.save(options.record, record.command('whole_run.py', argv), COLUMNS, rows,
-                    raw_rate=statistics.median(r[3] for r in runs))
+        record.save(options.record, record.command('whole_run.py', argv), COLUMNS, rows, raw_rate=median['raw'])
         print(f"recorded in benchmarks/results/{options.record}.json")
 
 
