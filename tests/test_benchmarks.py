@@ -309,7 +309,7 @@ def test_whole_run_times_main_py_as_a_user_starts_it_and_reads_it_in_raw_env_ste
         assert int(steps.replace(',', '')) >= 2000 and float(seconds) > 0
         # the three parts of the process add up to it (each rounded to tenths)
         assert float(before) + float(training) + float(after) == pytest.approx(float(seconds), abs=0.16)
-        assert min(float(before), float(training), float(after)) > 0
+        assert float(before) > 0 and float(after) > 0 and float(training) >= 0    # 2,000 steps: ~0.0 s
         # the whole process in raw env steps: its seconds x the raw env's rate before it
         assert float(whole[:-1]) == pytest.approx(float(seconds) * float(raw.replace(',', '')) / 1e6, abs=0.01)
     assert list((tmp_path / 'run').iterdir()) == []       # every file of a run in its own folder
