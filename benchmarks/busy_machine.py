@@ -13,38 +13,30 @@ way (the same env steps): only its seconds change.
 """
 import argparse
 import os
-import re
 import subprocess
 import sys
-import tempfile
-import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import record  # noqa: E402
+from whole_run import whole_run  # noqa: E402
 
-MAIN = os.path.join(HERE, '..', 'main.py')
 NETWORKS = {'mlp': [], 'gaussian': ['ENV_ID=MountainCarContinuous-v0'],
             'lstm': ['POLICY=lstm', 'HIDE_VELOCITY=True'], 'cnn': ['POLICY=cnn']}
 
 
 def timed_run(flags, wait, busy):
-    """Seconds of main.py's whole process with flags, and its env steps; busy: beside a process
-    that spins on one core."""
-    folder = tempfile.mkdtemp(prefix='busy_machine_')
-    env = {**os.environ, 'OMP_WAIT_POLICY': wait, 'SDL_VIDEODRIVER': 'dummy'}
+    """Seconds of main.py's whole process with flags (whole_run.py's, SEED=0, no video or files
+    but the model), and its env steps; busy: beside a process that spins on one core."""
     spinner = subprocess.Popen([sys.executable, '-c', 'while True: pass']) if busy else None
     try:
-        start = time.perf_counter()
-        out = subprocess.run([sys.executable, MAIN, 'SAVE_VIDEO=False', f'MODEL_PATH={folder}/m.pth',
-                              'LOG_PATH=None', 'CURVE_PATH=None', 'PICTURE_PATH=None', *flags],
-                             capture_output=True, text=True, cwd=folder, env=env, check=True)
-        seconds = time.perf_counter() - start
+        run = whole_run(0, ['SAVE_VIDEO=False', 'LOG_PATH=None', 'CURVE_PATH=None', 'PICTURE_PATH=None', *flags],
+                        {'OMP_WAIT_POLICY': wait})
     finally:
         if spinner is not None:
             spinner.kill()
             spinner.wait()
-    return seconds, re.search(r'([\d,]+) env steps in ', out.stdout)[1]
+    return run['seconds'], f"{run['steps']:,}"
 
 
 def main_benchmark(argv):

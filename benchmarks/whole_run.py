@@ -28,15 +28,15 @@ COLUMNS = ['seed', 'env steps of training', 'seconds, the whole process', 'befor
            'after the stop', 'raw env steps/s before it', 'the whole process in raw env steps']
 
 
-def whole_run(seed, flags):
+def whole_run(seed, flags, environment=()):
     """Seconds of `python main.py SEED=seed flags...` from start to exit, split where its lines
     say (before 'Training on', training to 'Stopping' or, at a budget, 'Saved model', and after),
-    and its env steps."""
+    and its env steps; environment: variables to set for it (busy_machine's OMP_WAIT_POLICY)."""
     folder = tempfile.mkdtemp(prefix=f'whole_run_{seed}_')
     paths = [f'MODEL_PATH={folder}/model.pth', f'LOG_PATH={folder}/training_log.csv',
              f'CURVE_PATH={folder}/learning_curve.png', f'PICTURE_PATH={folder}/policy.png',
              f'VIDEO_PATH={folder}/video.mp4']
-    env = {**os.environ, 'SDL_VIDEODRIVER': 'dummy', 'PYTHONUNBUFFERED': '1'}   # each line as printed
+    env = {**os.environ, **dict(environment), 'SDL_VIDEODRIVER': 'dummy', 'PYTHONUNBUFFERED': '1'}   # lines as printed
     start, marks, lines = time.perf_counter(), {}, []
     # stderr to a file: a pipe nobody reads while stdout is read could fill and stall the run
     with open(os.path.join(folder, 'stderr.txt'), 'w+') as errors, \
