@@ -137,10 +137,9 @@ FOUR_ENVS_HOLDING_4 = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.9964), 'LEARNING_RATE':
                        'POLICY_AVERAGE': (0.603, 0.61), 'UPDATE_STEPS': (256, 1024),
                        'TRAIN_TIME_LIMIT': (2_000, 10_000), 'ACTION_REPEAT': (8, 4)}
 VARIANTS = {
-    # the Gaussian: its rewards are not all -1 (an energy cost, +100 at the flag), so no evaluation
-    # may give up; a stop at a confirmed 95 (the env's threshold: 90). Noise costs energy: a wide sigma
-    # and an entropy bonus teach full thrust, which noise cannot spoil but scores less; a narrow one
-    # (held 2 steps to explore), a small learning rate and gamma ~1 (an undiscounted score) keep a gentle push
+    # the Gaussian: an energy cost, +100 at the flag: no evaluation may give up; a stop at a confirmed 95
+    # (threshold 90). Noise costs energy: a wide sigma and an entropy bonus teach full thrust, safe but dear;
+    # a narrow one, held 2 steps to explore, a small learning rate and gamma ~1 (no discount) keep a gentle push
     ('ENV_ID', 'MountainCarContinuous-v0'): {
         **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 2), 'STOP_RETURN': (-100.0, 95.0), 'INIT_STD': (1.0, 0.5),
         'ENTROPY_COEF': (0.0421, 0.001), 'GAMMA': (0.9971, 0.9999), 'LEARNING_RATE': (2.69e-3, 5e-4),
@@ -801,7 +800,7 @@ class Optimizer:
         config = self.config
         optuna.logging.set_verbosity(optuna.logging.ERROR)   # run_until_full prints a line a trial
         # STORAGE's study, shared; a median pruner stops a trial below the others at the same step
-        study = studies.open_study(config, studies.make_pruner(config), self.SEARCH_SPACE)
+        study = studies.open_study(config, studies.make_pruner(), self.SEARCH_SPACE)
         studies.run_until_full(study, self.objective, n_trials, config)    # every worker's trials count
         best = studies.best_completed_trial(study, config)     # the article: study.best_params
         if save_params:

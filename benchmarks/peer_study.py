@@ -120,7 +120,7 @@ def main_study(argv):
     torch.set_num_threads(1)
     storage = args.storage or os.path.join(record.RESULTS, f'peer-study-{args.algo}.log')
     study = optuna.create_study(study_name=args.algo, storage=studies.make_storage(storage), direction='minimize',
-                                load_if_exists=True, pruner=studies.make_pruner({'FINETUNE_STEPS': args.steps}))
+                                load_if_exists=True, pruner=studies.make_pruner())
     # seeded by the trials the study holds: a second worker, or one going on, draws flags of its own
     study.sampler = optuna.samplers.TPESampler(seed=len(study.trials))
     if not study.trials:

@@ -30,14 +30,14 @@ class StudyFull(Exception):
     reason = 'started past the budget of trials'
 
 
-def make_pruner(config):
+def make_pruner():
     """The pruner stops a trial whose points still to go to the threshold (HeldCrossing) are
     more than the median of the completed trials' at the same step. Median rather than
     successive halving: every trial reports at the same steps, which is what the median rule
     compares, and it needs no resource schedule. No pruning before 5 trials have completed (a
     median of fewer is noise), nor in the first quarter of each seed's run (see
     report_evaluation)."""
-    return optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=0)
+    return optuna.pruners.MedianPruner(n_startup_trials=5)
 
 
 def open_study(config, pruner, search_space):
