@@ -5,6 +5,7 @@ import io
 import json
 import math
 import os
+import pathlib
 import re
 import runpy
 import sys
@@ -284,8 +285,8 @@ def test_each_benchmark_records_the_table_of_its_section(tmp_path, monkeypatch, 
             assert shape(row[0] for row in new['rows']) == shape(row[0] for row in shipped['rows'])
 
 
-SCRIPTS = sorted(name for name in os.listdir(os.path.join(ROOT, 'benchmarks'))
-                 if name.endswith('.py') and "__name__ == '__main__'" in open(os.path.join(ROOT, 'benchmarks', name)).read())
+SCRIPTS = sorted(path.name for path in pathlib.Path(ROOT, 'benchmarks').glob('*.py')
+                 if "__name__ == '__main__'" in path.read_text())
 
 
 @pytest.mark.parametrize('name', SCRIPTS)
