@@ -18,7 +18,6 @@ import contextlib
 import copy
 import os
 import random
-import sys
 import time
 from dataclasses import dataclass
 
@@ -125,8 +124,8 @@ FLAGS = command_line.flag_names(globals())
 
 # The variants: another ENV_ID or POLICY was measured with other values of some flags, written
 # FLAG: (its value above, the variant's). A variant sets a flag only while its line above holds the
-# first value, so an edit of yours always wins; a run prints what set each flag. All keep the study's
-# levers off (LEVERS_OFF), with the batch shapes of their measured runs: EIGHT_ENVS or FOUR_ENVS_HOLDING_4.
+# first value, so an edit of yours always wins; a run prints what set each flag. The Gaussian and the CNN
+# keep the study's levers off (LEVERS_OFF) with their runs' batches (FOUR_ENVS_HOLDING_4, EIGHT_ENVS).
 LEVERS_OFF = {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'MAX_GRAD_NORM': (2.0, None),
               'LR_HALF_LIFE': (400_000, None)}
 EIGHT_ENVS = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.998), 'ENTROPY_COEF': (0.0421, 0.0483),
@@ -144,12 +143,12 @@ VARIANTS = {
         **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 2), 'STOP_RETURN': (-100.0, 95.0), 'INIT_STD': (1.0, 0.5),
         'ENTROPY_COEF': (0.0421, 0.001), 'GAMMA': (0.9971, 0.9999), 'LEARNING_RATE': (2.69e-3, 5e-4),
         'CONFIRM_EPISODES': (1000, 500), 'EVAL_GIVE_UP': (True, False)},
-    # the LSTM: smaller steps, more entropy than FOUR_ENVS_HOLDING_4's, bigger batches; a stop at
-    # -105 (500 episodes), a 20 min cap
-    ('POLICY', 'lstm'): {**FOUR_ENVS_HOLDING_4, 'LEARNING_RATE': (2.69e-3, 6e-4),
-                         'ENTROPY_COEF': (0.0421, 0.02), 'EPISODES_PER_UPDATE': (8, 16),
-                         'UPDATE_STEPS': (256, 4096), 'STOP_RETURN': (-100.0, -105.0),
-                         'CONFIRM_EPISODES': (1000, 500), 'MAX_TRAIN_SECONDS': (540.0, 1200.0)},
+    # the LSTM: the default batches, hold and stop; steps a quarter as big (the default's collapse to one
+    # action on some seeds), decaying slower, Adam's usual beta_1; one thread (small steps, one by one)
+    ('POLICY', 'lstm'): {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'LR_HALF_LIFE': (400_000, 1_000_000),
+                         'GAMMA': (0.9971, 0.9964), 'LEARNING_RATE': (2.69e-3, 6e-4),
+                         'VALUE_LEARNING_RATE': (8.48e-3, 1.15e-3), 'POLICY_AVERAGE': (0.603, 0.61),
+                         'THREADS': (2, 1)},
     # the CNN: smaller learning rates; a stop at -105 (500 episodes); a budget of env steps, not seconds
     ('POLICY', 'cnn'): {**EIGHT_ENVS, 'LEARNING_RATE': (2.69e-3, 5e-4), 'STOP_RETURN': (-100.0, -105.0),
                         'VALUE_LEARNING_RATE': (8.48e-3, 5e-4), 'CONFIRM_EPISODES': (1000, 500),
@@ -996,4 +995,4 @@ def main(argv=None):
 if __name__ == "__main__":
     status = main()
     if command_line.ran_as_script(globals().get('__file__')):    # a notebook's kernel goes on running
-        sys.exit(status)
+        errors.exit_process(status)

@@ -1,5 +1,6 @@
-"""The errors that main() turns into an exit status and a one-line message (exit_status), and the
-NaN check."""
+"""The errors that main() turns into an exit status and a one-line message (exit_status), the NaN
+check, and the end of the process (exit_process)."""
+import gc
 import signal
 import sys
 
@@ -48,6 +49,14 @@ def exit_status(work):
     except KeyboardInterrupt as e:
         return e.exit_status if isinstance(e, Interrupted) else 130
     return 0
+
+
+def exit_process(status):
+    """Ends `python main.py` with status. Python's last garbage collection walks every object that
+    torch and its compiler made, about a second (benchmarks: whole_run); frozen first, they are left
+    to the OS, which frees the process's memory at once. Every file is written and closed by now."""
+    gc.freeze()
+    sys.exit(status)
 
 
 def one_line(message):
