@@ -46,7 +46,9 @@ def run_python(args, cwd):
 
 
 def test_an_edit_of_main_py_trains_with_the_edited_values_and_says_so(tmp_path):
-    edited_main = copy_of_main(tmp_path, {**TINY_LINES, 'POLICY': "'lstm'", 'LEARNING_RATE': '1e-3'})
+    # LR_HALF_LIFE edited too: the checkpoint's learning rate is then the edited one, undecayed
+    edited_main = copy_of_main(tmp_path, {**TINY_LINES, 'POLICY': "'lstm'", 'LEARNING_RATE': '1e-3',
+                                          'LR_HALF_LIFE': 'None'})
     result = main_in_process([], tmp_path, edited_main)
     assert result.returncode == 0, result.stderr
     assert 'Training with lr=0.001, ' in result.stdout
@@ -58,15 +60,15 @@ def test_an_edit_of_main_py_trains_with_the_edited_values_and_says_so(tmp_path):
     assert checkpoint['policy_class'] == 'RNNPolicyNetwork'
     assert checkpoint['config']['LEARNING_RATE'] == 1e-3
     assert [g['lr'] for g in checkpoint['optimizer']['param_groups']] == [1e-3]
-    assert checkpoint['config']['ENTROPY_COEF'] == LSTM['ENTROPY_COEF'] != main.ENTROPY_COEF
+    assert checkpoint['config']['VALUE_LEARNING_RATE'] == LSTM['VALUE_LEARNING_RATE'] != main.VALUE_LEARNING_RATE
     assert checkpoint['config']['GAMMA'] == LSTM['GAMMA'] != main.GAMMA
-    assert checkpoint['config']['TRAIN_TIME_LIMIT'] == 300 != LSTM['TRAIN_TIME_LIMIT']   # edited
+    assert checkpoint['config']['TRAIN_TIME_LIMIT'] == 300 != main.TRAIN_TIME_LIMIT   # edited
 
 
 def test_a_variant_chosen_in_the_file_applies_to_the_lines_left_alone(tmp_path):
     config = copy_of_main(tmp_path, {'POLICY': "'lstm'"}).parse_flags([])
-    assert (config['LEARNING_RATE'], config['EPISODES_PER_UPDATE'], config.origins['LEARNING_RATE']) == \
-        (LSTM['LEARNING_RATE'], LSTM['EPISODES_PER_UPDATE'], 'the POLICY=lstm variant')
+    assert (config['LEARNING_RATE'], config['LR_HALF_LIFE'], config.origins['LEARNING_RATE']) == \
+        (LSTM['LEARNING_RATE'], LSTM['LR_HALF_LIFE'], 'the POLICY=lstm variant')
 
 
 def test_every_variant_is_written_against_the_values_of_the_lines_above_it():
@@ -79,19 +81,19 @@ def test_every_variant_is_written_against_the_values_of_the_lines_above_it():
 
 
 def test_the_command_line_wins_over_a_variant_and_the_run_says_where_each_flag_came_from(tiny, tmp_path):
-    args = [*tiny, 'POLICY=lstm', 'HIDE_VELOCITY=True', 'ENTROPY_COEF=0.01', 'SAVE_VIDEO=False',
+    args = [*tiny, 'POLICY=lstm', 'HIDE_VELOCITY=True', 'VALUE_LEARNING_RATE=0.01', 'SAVE_VIDEO=False',
             f'MODEL_PATH={tmp_path}/m.pth', 'TRAINING_EPISODES=4']
     config = main.parse_flags(args)
-    assert config['ENTROPY_COEF'] == 0.01 and config['LEARNING_RATE'] == LSTM['LEARNING_RATE']
+    assert config['VALUE_LEARNING_RATE'] == 0.01 and config['LEARNING_RATE'] == LSTM['LEARNING_RATE']
     result = main_in_process(args, tmp_path)
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     start = lines.index("Flags not as main.py's lines set them:")
     by_origin = dict(line.strip().split(': ', 1) for line in lines[start + 1:start + 3])
-    assert 'ENTROPY_COEF=0.01' in by_origin['the command line']
+    assert 'VALUE_LEARNING_RATE=0.01' in by_origin['the command line']
     assert 'HIDE_VELOCITY=True' in by_origin['the command line']
     assert f"LEARNING_RATE={LSTM['LEARNING_RATE']:.4g}" in by_origin['the POLICY=lstm variant']
-    assert 'ENTROPY_COEF' not in by_origin['the POLICY=lstm variant']
+    assert 'VALUE_LEARNING_RATE' not in by_origin['the POLICY=lstm variant']
     # a run with every flag as main.py's lines set it says nothing of the kind
     assert flag_origin_lines(main.parse_flags([]), main.default_config()) == []
 
