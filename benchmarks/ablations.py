@@ -27,7 +27,7 @@ import record  # noqa: E402
 from time_to_solve import int_list_arg, main, measure_options, raw_steps_per_second, solve_one  # noqa: E402
 
 BUDGET = ['MAX_ENV_STEPS=6000000', 'MAX_TRAIN_SECONDS=300']
-# The flags the variants share (main.FOUR_ENVS_HOLDING_4), each action held for 4 steps
+# The flags of main.FOUR_ENVS_HOLDING_4 (the Gaussian's variant builds on them), each action held 4 steps
 VARIANTS_SHARED = [f'{name}={value}' for name, (_, value) in main.FOUR_ENVS_HOLDING_4.items()]
 # The best trial of the study whose score was the greedy mean after 2 x 500,000 env steps: 8 envs,
 # the levers off (main.EIGHT_ENVS), and its learning rates

@@ -5,11 +5,11 @@
 
 For each network (its variant, SEED=0, no video), main.py's whole process is timed alone, then
 while another process spins on one core (`while True: pass`), one after the other. PyTorch's
-update runs on THREADS=2 threads, which meet at the end of every parallel piece of work: with
-OpenMP's active wait a thread that arrives first spins, holding a core the busy process needs,
-while the thread it waits for has none. main.py sets OMP_WAIT_POLICY=PASSIVE (the waiting thread
-sleeps); --waits ACTIVE measures OpenMP's own default beside it. The run is the same run either
-way (the same env steps): only its seconds change.
+update runs on THREADS threads (2; the LSTM's variant, 1), which meet at the end of every
+parallel piece of work: with OpenMP's active wait a thread that arrives first spins, holding a
+core the busy process needs, while the thread it waits for has none. main.py sets
+OMP_WAIT_POLICY=PASSIVE (the waiting thread sleeps); --waits ACTIVE measures OpenMP's own default
+beside it. The run is the same run either way (the same env steps): only its seconds change.
 """
 import argparse
 import os
@@ -40,7 +40,7 @@ def timed_run(flags, wait, busy):
 
 
 def main_benchmark(argv):
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--networks', default='mlp,gaussian,lstm,cnn')
     parser.add_argument('--waits', default='PASSIVE', help="OMP_WAIT_POLICY values (main.py's: PASSIVE)")
     parser.add_argument('--record', metavar='NAME', help='write the table to benchmarks/results/NAME.json')
