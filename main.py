@@ -143,13 +143,13 @@ VARIANTS = {
         **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 2), 'STOP_RETURN': (-100.0, 95.0), 'INIT_STD': (1.0, 0.5),
         'ENTROPY_COEF': (0.0421, 0.001), 'GAMMA': (0.9971, 0.9999), 'LEARNING_RATE': (2.69e-3, 5e-4),
         'CONFIRM_EPISODES': (1000, 500), 'EVAL_GIVE_UP': (True, False)},
-    # the LSTM: the default batches, hold and stop; steps a quarter as big (the default's collapse to one
-    # action on some seeds), decaying slower, Adam's usual beta_1; one thread (small steps, one by one)
-    ('POLICY', 'lstm'): {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'LR_HALF_LIFE': (400_000, 1_000_000),
-                         'GAMMA': (0.9971, 0.9964), 'LEARNING_RATE': (2.69e-3, 6e-4),
+    # the LSTM: the default's hold, batches, entropy bonus, clipping and stop; FOUR_ENVS_HOLDING_4's other
+    # values; a quarter of the default's rate, halving per 1M steps (the default's whole collapsed on a seed)
+    ('POLICY', 'lstm'): {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'GAMMA': (0.9971, 0.9964),
                          'VALUE_LEARNING_RATE': (8.48e-3, 1.15e-3), 'POLICY_AVERAGE': (0.603, 0.61),
-                         'THREADS': (2, 1)},
-    # the CNN: smaller learning rates; a stop at -105 (500 episodes); a budget of env steps, not seconds
+                         'LEARNING_RATE': (2.69e-3, 6e-4), 'LR_HALF_LIFE': (400_000, 1_000_000),
+                         'THREADS': (2, 1)},   # one thread, as its runs were measured
+    # the CNN: smaller learning rates; a stop at -105 (500 episodes); a budget of 6M env steps
     ('POLICY', 'cnn'): {**EIGHT_ENVS, 'LEARNING_RATE': (2.69e-3, 5e-4), 'STOP_RETURN': (-100.0, -105.0),
                         'VALUE_LEARNING_RATE': (8.48e-3, 5e-4), 'CONFIRM_EPISODES': (1000, 500),
                         'MAX_ENV_STEPS': (20_000_000, 6_000_000)},
