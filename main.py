@@ -83,6 +83,7 @@ MAX_LAG = None                # learn only from steps sampled <= this many updat
 VALUE_LEARNING_RATE = 8.48e-3  # Adam learning rate of the value network
 VALUE_UPDATES = 2             # steps that fit the value network to each batch's returns
 LR_HALF_LIFE = 400_000        # env steps in which the policy's learning rate halves; None: constant
+LR_FLOOR = 0.0                # the halving stops at this fraction of LEARNING_RATE; 0: it never stops
 MAX_GRAD_NORM = 2.0           # clip the policy gradient's norm to this before its step; None: never
 ADAM_BETA1 = 0.5              # Adam's beta_1 for both networks: how long its average of gradients is
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (of order 1, not 100)
@@ -635,10 +636,11 @@ class REINFORCE:
             entropy += chunk_entropy.item() * weight
             loss += policy_loss.item() * weight
         # REINFORCE: theta <- theta - lr * Adam(grad loss), a step up the estimated gradient.
-        # ADDED: lr = LEARNING_RATE * 2^(-env steps / LR_HALF_LIFE): big steps late knock a good policy off
+        # ADDED: lr = LEARNING_RATE * max(2^(-env steps / LR_HALF_LIFE), LR_FLOOR): big steps late
+        # knock a good policy off; too small, they no longer improve it
         if config['LR_HALF_LIFE'] is not None:
-            halvings = self.env_steps / config['LR_HALF_LIFE']
-            self.optimizer.param_groups[0]['lr'] = config['LEARNING_RATE'] * 0.5 ** halvings
+            decay = max(0.5 ** (self.env_steps / config['LR_HALF_LIFE']), config['LR_FLOOR'])
+            self.optimizer.param_groups[0]['lr'] = config['LEARNING_RATE'] * decay
         errors.check_finite('policy loss', loss, self.env_steps)
         if config['MAX_GRAD_NORM'] is not None:   # ADDED: a step no longer than MAX_GRAD_NORM
             nn.utils.clip_grad_norm_(self.policy_network.parameters(), config['MAX_GRAD_NORM'])

@@ -191,6 +191,7 @@ def check_config(config, search_space):
             f"MAX_GRAD_NORM={config['MAX_GRAD_NORM']}: must be > 0, or None (no clipping)")
     require(config['LR_HALF_LIFE'] is None or config['LR_HALF_LIFE'] > 0,
             f"LR_HALF_LIFE={config['LR_HALF_LIFE']}: must be > 0 env steps, or None (a constant rate)")
+    require(0 <= config['LR_FLOOR'] <= 1, f"LR_FLOOR={config['LR_FLOOR']}: must be in [0, 1]")
     require(0 <= config['ADAM_BETA1'] < 1, f"ADAM_BETA1={config['ADAM_BETA1']}: must be in [0, 1)")
     require(config['ENTROPY_COEF'] >= 0, f"ENTROPY_COEF={config['ENTROPY_COEF']}: must be >= 0")
     require(config['MAX_TRAIN_SECONDS'] > 0, f"MAX_TRAIN_SECONDS={config['MAX_TRAIN_SECONDS']}: must be > 0")

@@ -52,6 +52,8 @@ def test_values_are_typed_by_the_default():
     ('ACTION_REPEAT=0', 'ACTION_REPEAT=0: must be at least 1'),
     ('VALUE_UPDATES=0', 'VALUE_UPDATES=0: must be at least 1'),
     ('LR_HALF_LIFE=0', 'LR_HALF_LIFE=0.0: must be > 0 env steps, or None'),
+    ('LR_FLOOR=1.5', 'LR_FLOOR=1.5: must be in [0, 1]'),
+    ('LR_FLOOR=-0.1', 'LR_FLOOR=-0.1: must be in [0, 1]'),
     ('MAX_GRAD_NORM=-1', 'MAX_GRAD_NORM=-1.0: must be > 0, or None'),
     ('ADAM_BETA1=1', 'ADAM_BETA1=1.0: must be in [0, 1)'),
     ('ENTROPY_COEF=inf', 'ENTROPY_COEF=inf: must be a finite number'),
