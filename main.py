@@ -150,10 +150,10 @@ VARIANTS = {
                          'VALUE_LEARNING_RATE': (8.48e-3, 1.15e-3), 'POLICY_AVERAGE': (0.603, 0.61),
                          'LEARNING_RATE': (2.69e-3, 6e-4), 'LR_HALF_LIFE': (400_000, 1_000_000),
                          'THREADS': (2, 1)},   # one thread, as its runs were measured
-    # the CNN: smaller learning rates; a stop at -105 (500 episodes); a budget of 6M env steps
-    ('POLICY', 'cnn'): {**EIGHT_ENVS, 'LEARNING_RATE': (2.69e-3, 5e-4), 'STOP_RETURN': (-100.0, -105.0),
-                        'VALUE_LEARNING_RATE': (8.48e-3, 5e-4), 'CONFIRM_EPISODES': (1000, 500),
-                        'MAX_ENV_STEPS': (20_000_000, 6_000_000)},
+    # the CNN: smaller learning rates; 4x EIGHT_ENVS's entropy bonus (with it, some seeds froze on one action)
+    ('POLICY', 'cnn'): {**EIGHT_ENVS, 'ENTROPY_COEF': (0.0421, 0.2), 'LEARNING_RATE': (2.69e-3, 5e-4),
+                        'VALUE_LEARNING_RATE': (8.48e-3, 5e-4), 'MAX_ENV_STEPS': (20_000_000, 6_000_000),
+                        'THREADS': (2, 1)},   # one thread, as its runs were measured
 }
 
 
@@ -636,8 +636,7 @@ class REINFORCE:
             entropy += chunk_entropy.item() * weight
             loss += policy_loss.item() * weight
         # REINFORCE: theta <- theta - lr * Adam(grad loss), a step up the estimated gradient.
-        # ADDED: lr = LEARNING_RATE * max(2^(-env steps / LR_HALF_LIFE), LR_FLOOR): big steps late
-        # knock a good policy off; too small, they no longer improve it
+        # ADDED: lr = LEARNING_RATE * max(2^(-env steps / LR_HALF_LIFE), LR_FLOOR): big late steps undo a policy
         if config['LR_HALF_LIFE'] is not None:
             decay = max(0.5 ** (self.env_steps / config['LR_HALF_LIFE']), config['LR_FLOOR'])
             self.optimizer.param_groups[0]['lr'] = config['LEARNING_RATE'] * decay
