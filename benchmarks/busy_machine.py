@@ -5,7 +5,7 @@
 
 For each network (its variant, SEED=0, no video), main.py's whole process is timed alone, then
 while another process spins on one core (`while True: pass`), one after the other. PyTorch's
-update runs on THREADS threads (2; the LSTM's variant, 1), which meet at the end of every
+update runs on THREADS threads (2; the LSTM's and the CNN's, 1), which meet at the end of every
 parallel piece of work: with OpenMP's active wait a thread that arrives first spins, holding a
 core the busy process needs, while the thread it waits for has none. main.py sets
 OMP_WAIT_POLICY=PASSIVE (the waiting thread sleeps); --waits ACTIVE measures OpenMP's own default

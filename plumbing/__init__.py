@@ -19,7 +19,7 @@ step and the action hold: gymnasium's equations, named in main.py's 4.5):
   study           the Optuna study's storage, its measure of a trial's seed, budget, pruner,
                   heartbeat and plots
   cpu             PyTorch's devices: DEVICE's choice; the CPU's threads and oneDNN
-  errors          the errors main() turns into exit statuses, and the NaN check
+  errors          the errors main() turns into exit statuses, the NaN check, the end of the process
 
 Nothing here imports main: what a function needs of main.py (the config, a trainer, the
 policy classes) it takes as an argument.
