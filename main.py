@@ -150,7 +150,7 @@ VARIANTS = {
                          'VALUE_LEARNING_RATE': (8.48e-3, 1.15e-3), 'POLICY_AVERAGE': (0.603, 0.61),
                          'LEARNING_RATE': (2.69e-3, 6e-4), 'LR_HALF_LIFE': (400_000, 1_000_000),
                          'THREADS': (2, 1)},   # one thread, as its runs were measured
-    # the CNN: smaller learning rates; 4x EIGHT_ENVS's entropy bonus (with it, some seeds froze on one action)
+    # the CNN: smaller learning rates; 4x EIGHT_ENVS's entropy bonus (with less, some seeds froze on one action)
     ('POLICY', 'cnn'): {**EIGHT_ENVS, 'ENTROPY_COEF': (0.0421, 0.2), 'LEARNING_RATE': (2.69e-3, 5e-4),
                         'VALUE_LEARNING_RATE': (8.48e-3, 5e-4), 'MAX_ENV_STEPS': (20_000_000, 6_000_000),
                         'THREADS': (2, 1)},   # one thread, as its runs were measured
