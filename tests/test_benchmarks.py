@@ -320,11 +320,12 @@ def test_busy_machine_times_a_run_alone_and_beside_a_busy_process(tmp_path, monk
     import record
     monkeypatch.setattr(record, 'RESULTS', str(tmp_path / 'results'))
     (tmp_path / 'run').mkdir()
-    out = run_benchmark('busy_machine.py', ['--networks', 'mlp', '--record', 'x', *TINY,
+    out = run_benchmark('busy_machine.py', ['--networks', 'mlp', '--raw-steps', '2000', '--record', 'x', *TINY,
                                             'MAX_ENV_STEPS=2000', 'EVAL_EPISODES=3'], tmp_path / 'run')
     assert out.returncode == 0, out.stderr
     [row] = record.load('x')['rows']
-    network, wait, alone, busy, ratio, steps = row
+    network, wait, alone, busy, ratio, steps, raw = row
+    assert record.load('x')['raw_env_steps_per_second'] == pytest.approx(float(raw.replace(',', '')), abs=0.5)
     assert (network, wait) == ('mlp', 'PASSIVE') and float(alone) > 0 and float(busy) > 0
     # the ratio is of the unrounded seconds: it lies between the ratios the rounding allows
     low, high = (float(busy) - 0.05) / (float(alone) + 0.05), (float(busy) + 0.05) / (float(alone) - 0.05)
