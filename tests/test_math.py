@@ -375,28 +375,28 @@ def test_max_grad_norm_caps_the_policy_gradient_that_adam_steps_on(tiny, monkeyp
         assert norms[0] == pytest.approx(0.01, rel=1e-4)
 
 
-def test_the_policy_learning_rate_halves_every_lr_half_life_env_steps(tiny, monkeypatch):
-    flags = [*tiny, 'LR_HALF_LIFE=1000', 'LEARNING_RATE=0.004', 'VALUE_LEARNING_RATE=0.001']
+def policy_learning_rates(flags, env_steps_at_updates, monkeypatch):
+    """The policy's learning rate at each of a trainer's updates, made at the given env steps; and
+    the trainer."""
     trainer = main.build_trainer(main.parse_flags(flags), torch.device('cpu'))
     used, step = [], trainer.optimizer.step
     monkeypatch.setattr(trainer.optimizer, 'step',
                         lambda: (used.append(trainer.optimizer.param_groups[0]['lr']), step()))
     rng = np.random.default_rng(0)
-    for env_steps in (0, 1000, 3000):
+    for env_steps in env_steps_at_updates:
         trainer.env_steps = env_steps
         trainer.update_policy([episode(40, True, rng), episode(60, False, rng)])
+    return used, trainer
+
+
+def test_the_policy_learning_rate_halves_every_lr_half_life_env_steps(tiny, monkeypatch):
+    flags = [*tiny, 'LR_HALF_LIFE=1000', 'LEARNING_RATE=0.004', 'VALUE_LEARNING_RATE=0.001']
+    used, trainer = policy_learning_rates(flags, (0, 1000, 3000), monkeypatch)
     assert used == pytest.approx([0.004, 0.002, 0.0005])      # LEARNING_RATE * 2^(-steps / 1000)
     assert trainer.value_optimizer.param_groups[0]['lr'] == 0.001   # the baseline's stays
 
 
 def test_the_halving_stops_at_lr_floor(tiny, monkeypatch):
     flags = [*tiny, 'LR_HALF_LIFE=1000', 'LR_FLOOR=0.25', 'LEARNING_RATE=0.004']
-    trainer = main.build_trainer(main.parse_flags(flags), torch.device('cpu'))
-    used, step = [], trainer.optimizer.step
-    monkeypatch.setattr(trainer.optimizer, 'step',
-                        lambda: (used.append(trainer.optimizer.param_groups[0]['lr']), step()))
-    rng = np.random.default_rng(0)
-    for env_steps in (1000, 2000, 3000, 50_000):
-        trainer.env_steps = env_steps
-        trainer.update_policy([episode(40, True, rng), episode(60, False, rng)])
+    used, _ = policy_learning_rates(flags, (1000, 2000, 3000, 50_000), monkeypatch)
     assert used == pytest.approx([0.002, 0.001, 0.001, 0.001])   # LEARNING_RATE * max(2^(-k), 1/4)
