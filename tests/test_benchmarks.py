@@ -484,6 +484,24 @@ def test_the_peer_study_measures_as_reinforces_study_does_from_the_zoos_flags():
             assert zoo[name] in values if isinstance(values, list) else values[0] <= zoo[name] <= values[1]
 
 
+def test_the_holding_study_tunes_its_four_flags_and_keeps_the_rest_as_given(tmp_path):
+    import optuna
+    import holding_study
+    storage, params = tmp_path / 'study.log', tmp_path / 'params.pkl'
+    argv = [*TINY, 'FINETUNE_TRIALS=2', 'FINETUNE_STEPS=2000', 'FINETUNE_SEEDS=1', 'THREADS=1',
+            f'STORAGE={storage}', f'PARAMS_PATH={params}']
+    with contextlib.redirect_stdout(io.StringIO()):
+        best = holding_study.run(argv)
+    study = optuna.load_study(study_name='reinforce', storage=optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(str(storage))))
+    config = main.parse_flags(argv)
+    first, second = study.trials
+    assert first.params == {name: config[name] for name in holding_study.SEARCH_SPACE}   # the flags as given
+    assert set(second.params) == {'LEARNING_RATE', 'POLICY_AVERAGE', 'LR_HALF_LIFE', 'LR_FLOOR'}
+    assert second.params['LR_FLOOR'] in holding_study.SEARCH_SPACE['LR_FLOOR']
+    assert set(best) == set(holding_study.SEARCH_SPACE) and os.path.isfile(params)
+
+
 def test_the_conditions_study_keeps_the_flags_given_out_of_its_search(tmp_path):
     import optuna
     import conditions_study
