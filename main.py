@@ -123,10 +123,10 @@ HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker
 # Every name above in capitals is a flag; nothing below is.
 FLAGS = command_line.flag_names(globals())
 
-# The variants: another ENV_ID or POLICY was measured with other values of some flags, written
-# FLAG: (its value above, the variant's). A variant sets a flag only while its line above holds the
-# first value, so an edit of yours always wins; a run prints what set each flag. The Gaussian and the CNN
-# keep the study's levers off (LEVERS_OFF) with their runs' batches (FOUR_ENVS_HOLDING_4, EIGHT_ENVS).
+# The variants: another ENV_ID or POLICY was measured with other values of some flags, written FLAG: (its
+# value above, the variant's). A variant sets a flag only while its line above holds the first value, so an
+# edit of yours always wins; a run prints what set each flag. The Gaussian and the CNN turn off four levers the
+# study tuned (LEVERS_OFF: one fit of V, Adam's beta_1, no clipping or decay), with their runs' batches.
 LEVERS_OFF = {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'MAX_GRAD_NORM': (2.0, None),
               'LR_HALF_LIFE': (400_000, None)}
 EIGHT_ENVS = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.998), 'ENTROPY_COEF': (0.0421, 0.0483),
@@ -555,9 +555,9 @@ class REINFORCE:
                                vector=self.config['VECTOR_ENV'])
 
     def collect_episodes(self, n_episodes, max_steps=None, max_env_steps=float('inf')):
-        """Steps all envs in lockstep until n_episodes have finished (or fewer holding max_steps env
-        steps) and returns them; each env starts anew as its episode ends, and episodes still
-        running go on into the next batch (the lag). Budget spent first: none (see self.pending)."""
+        """Steps all envs in lockstep until n_episodes have finished (or fewer holding max_steps env steps)
+        and returns them; each env starts anew as its episode ends, and episodes still running go on into
+        the next batch (the lag). If max_env_steps runs out first: none, the finished kept in self.pending."""
         if self.observations is None:
             self.start_envs()
         finished = self.pending
@@ -728,7 +728,8 @@ def record_video(policy_network, env_id, path, seed, device='cpu'):
     its number of frames. The article's VideoRecorder, which filmed training, is gone from
     Gymnasium 1.x; here the trained policy is filmed from gymnasium's rgb_array frames."""
     env = make_env(env_id, policy_network.frames, policy_network.action_repeat, render_mode='rgb_array')
-    frames = wrapper(env, ActionRepeat).film = []     # every env step's frame, not each action's
+    frames = []                                  # every env step's frame, not each action's:
+    wrapper(env, ActionRepeat).film = frames     # the hold appends each env step's, play_greedy the first
     progress.play_greedy(policy_network, env, seed, device, film=frames)
     env.close()
     files.write_video(path, frames, fps=env.metadata.get('render_fps', 30))
