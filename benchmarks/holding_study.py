@@ -13,8 +13,8 @@ seeds, pruner, constraint (every seed stops at a confirmed STOP_RETURN within FI
 first trial (the flags as given) and storage; a second process with the same command is a second
 worker. FINETUNE_STEPS=1000000: a rate that halves early learns the last points slowly, and a
 study capped at 600,000 env steps would rule it out before it could stop. Its params file holds
-LR_FLOOR, which main.py's own study does not tune: measure its best with the flags on the command
-line (study_summary.py prints them), not with LOAD_PARAMS.
+LR_FLOOR, which main.py's own study does not tune: measure its best with its flags on the command
+line (the last line of the study prints them), not with LOAD_PARAMS.
 """
 import os
 import sys
