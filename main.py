@@ -7,7 +7,7 @@ Run:   python main.py                      (train, evaluate, save model/model.pt
        python main.py FINETUNE=True        (run or join the Optuna study, then train with its best)
 
 On a 2-core CPU the car learns to cross the mountain by the Gym criterion (a greedy mean return
->= -110 on the standard 200-step env) in seconds, and stops at a confirmed -100 in under a
+>= -110 on the standard 200-step env) in seconds, and stops at a confirmed -99.5 in under a
 minute. The file follows the article's sections, each a `# %%` cell (a notebook in VS Code,
 PyCharm, Spyder or jupytext). The algorithm, its loop, schedule and stop rule are here, each
 departure from the article with its reason; the env a default run steps is gymnasium's equations,
@@ -56,7 +56,7 @@ RENDER_MODE = None            # None: no window; 'human': show greedy episodes (
 TRAINING_EPISODES = 100_000   # most training episodes (article: 1,000); a run stops far sooner
 FINETUNE_TRIALS = 40          # trials of the study, counted across all its workers (article: 100)
 GAMMA = 0.9971                # discount per env step: an action held k steps, gamma^k (article: 0.99)
-LEARNING_RATE = 2.69e-3       # Adam learning rate of the policy network (article: 1e-3)
+LEARNING_RATE = 2.76e-3       # Adam learning rate of the policy network (article: 1e-3)
 # What its code fixed: the env, the network, the device, the seed
 ENV_ID = 'MountainCar-v0'     # the Gymnasium env; 'MountainCarContinuous-v0': the Gaussian policy
 POLICY = 'mlp'                # 'mlp': feed-forward (4.2); 'lstm', 'cnn': recurrent, convolutional
@@ -69,7 +69,7 @@ TRAIN_TIME_LIMIT = 2_000      # env steps before a training episode is cut off; 
 NUM_ENVS = 4                  # environments stepped side by side, one batched forward pass
 BASELINE = True               # True: subtract a learned value baseline V(s) from the return
 ENTROPY_COEF = 0.0421         # weight of the entropy bonus that keeps the policy exploring
-STOP_RETURN = -100.0          # stop once an evaluation averages at least this; None: never
+STOP_RETURN = -99.5           # stop once an evaluation averages at least this; None: never
 
 
 # %% The rest of the flags: REINFORCE's other changes, and the run's settings
@@ -82,13 +82,13 @@ BOOTSTRAP_CUT = True          # True: a cut episode's return ends with V(s_T) of
 MAX_LAG = None                # learn only from steps sampled <= this many updates ago; None: all
 VALUE_LEARNING_RATE = 8.48e-3  # Adam learning rate of the value network
 VALUE_UPDATES = 2             # steps that fit the value network to each batch's returns
-LR_HALF_LIFE = 400_000        # env steps in which the policy's learning rate halves; None: constant
-LR_FLOOR = 0.0                # the halving stops at this fraction of LEARNING_RATE; 0: it never stops
+LR_HALF_LIFE = 100_000        # env steps in which the policy's learning rate halves; None: constant
+LR_FLOOR = 0.5                # the halving stops at this fraction of LEARNING_RATE; 0: it never stops
 MAX_GRAD_NORM = 2.0           # clip the policy gradient's norm to this before its step; None: never
 ADAM_BETA1 = 0.5              # Adam's beta_1 for both networks: how long its average of gradients is
 RETURN_SCALE = 100.0          # the value network predicts G / RETURN_SCALE (of order 1, not 100)
 NORMALIZE_ADVANTAGES = True   # True: scale the advantages of a batch to mean 0, std 1
-POLICY_AVERAGE = 0.603        # evaluate and save avg <- avg + this * (theta - avg); 1: no average
+POLICY_AVERAGE = 0.0251       # evaluate and save avg <- avg + this * (theta - avg); 1: no average
 SUCCESS_GUARD = True          # True: a batch where no episode reached the goal trains only H(pi)
 SCALE_OBS = True              # True: the network maps position and velocity to [-1, 1]
 HIDE_VELOCITY = False         # True: the policy sees the position only (POLICY='lstm'; V sees all)
@@ -128,32 +128,32 @@ FLAGS = command_line.flag_names(globals())
 # edit of yours always wins; a run prints what set each flag. The Gaussian and the CNN turn off four levers the
 # study tuned (LEVERS_OFF: one fit of V, Adam's beta_1, no clipping or decay), with their runs' batches.
 LEVERS_OFF = {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'MAX_GRAD_NORM': (2.0, None),
-              'LR_HALF_LIFE': (400_000, None)}
+              'LR_HALF_LIFE': (100_000, None), 'LR_FLOOR': (0.5, 0.0)}
 EIGHT_ENVS = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.998), 'ENTROPY_COEF': (0.0421, 0.0483),
-              'POLICY_AVERAGE': (0.603, 0.0821), 'NUM_ENVS': (4, 8), 'EPISODES_PER_UPDATE': (8, 4),
+              'POLICY_AVERAGE': (0.0251, 0.0821), 'NUM_ENVS': (4, 8), 'EPISODES_PER_UPDATE': (8, 4),
               'UPDATE_STEPS': (256, 512), 'TRAIN_TIME_LIMIT': (2_000, 5_000)}
-FOUR_ENVS_HOLDING_4 = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.9964), 'LEARNING_RATE': (2.69e-3, 1.26e-3),
+FOUR_ENVS_HOLDING_4 = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.9964), 'LEARNING_RATE': (2.76e-3, 1.26e-3),
                        'VALUE_LEARNING_RATE': (8.48e-3, 1.15e-3), 'ENTROPY_COEF': (0.0421, 0.0074),
-                       'POLICY_AVERAGE': (0.603, 0.61), 'UPDATE_STEPS': (256, 1024),
+                       'POLICY_AVERAGE': (0.0251, 0.61), 'UPDATE_STEPS': (256, 1024),
                        'TRAIN_TIME_LIMIT': (2_000, 10_000), 'ACTION_REPEAT': (8, 4)}
 VARIANTS = {
     # the Gaussian: an energy cost, +100 at the flag: no evaluation may give up; a stop at a confirmed 95
     # (threshold 90). Noise costs energy: a wide sigma and an entropy bonus teach full thrust, safe but dear;
     # a narrow one, held 2 steps to explore, a small learning rate and gamma ~1 (no discount) keep a gentle push
     ('ENV_ID', 'MountainCarContinuous-v0'): {
-        **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 2), 'STOP_RETURN': (-100.0, 95.0), 'INIT_STD': (1.0, 0.5),
-        'ENTROPY_COEF': (0.0421, 0.001), 'GAMMA': (0.9971, 0.9999), 'LEARNING_RATE': (2.69e-3, 5e-4),
+        **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 2), 'STOP_RETURN': (-99.5, 95.0), 'INIT_STD': (1.0, 0.5),
+        'ENTROPY_COEF': (0.0421, 0.001), 'GAMMA': (0.9971, 0.9999), 'LEARNING_RATE': (2.76e-3, 5e-4),
         'CONFIRM_EPISODES': (1000, 500), 'EVAL_GIVE_UP': (True, False)},
-    # the LSTM: the default's hold, batches, entropy bonus, clipping and stop; FOUR_ENVS_HOLDING_4's other
-    # values; a quarter of the default's rate, halving per 1M steps (the default's whole collapsed on a seed)
+    # the LSTM: the default's hold, batches, entropy bonus and clipping, a stop at a confirmed -100;
+    # FOUR_ENVS_HOLDING_4's other values; a fifth of the default's rate, halving per 1M steps with no floor
     ('POLICY', 'lstm'): {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'GAMMA': (0.9971, 0.9964),
-                         'VALUE_LEARNING_RATE': (8.48e-3, 1.15e-3), 'POLICY_AVERAGE': (0.603, 0.61),
-                         'LEARNING_RATE': (2.69e-3, 6e-4), 'LR_HALF_LIFE': (400_000, 1_000_000),
-                         'THREADS': (2, 1)},   # one thread, as its runs were measured
+                         'VALUE_LEARNING_RATE': (8.48e-3, 1.15e-3), 'POLICY_AVERAGE': (0.0251, 0.61),
+                         'LEARNING_RATE': (2.76e-3, 6e-4), 'LR_HALF_LIFE': (100_000, 1_000_000),
+                         'LR_FLOOR': (0.5, 0.0), 'STOP_RETURN': (-99.5, -100.0), 'THREADS': (2, 1)},
     # the CNN: smaller learning rates; 4x EIGHT_ENVS's entropy bonus (with less, some seeds froze on one action)
-    ('POLICY', 'cnn'): {**EIGHT_ENVS, 'ENTROPY_COEF': (0.0421, 0.2), 'LEARNING_RATE': (2.69e-3, 5e-4),
+    ('POLICY', 'cnn'): {**EIGHT_ENVS, 'ENTROPY_COEF': (0.0421, 0.2), 'LEARNING_RATE': (2.76e-3, 5e-4),
                         'VALUE_LEARNING_RATE': (8.48e-3, 5e-4), 'MAX_ENV_STEPS': (20_000_000, 6_000_000),
-                        'THREADS': (2, 1)},   # one thread, as its runs were measured
+                        'STOP_RETURN': (-99.5, -100.0), 'THREADS': (2, 1)},   # one thread, as measured
 }
 
 

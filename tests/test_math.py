@@ -390,7 +390,7 @@ def policy_learning_rates(flags, env_steps_at_updates, monkeypatch):
 
 
 def test_the_policy_learning_rate_halves_every_lr_half_life_env_steps(tiny, monkeypatch):
-    flags = [*tiny, 'LR_HALF_LIFE=1000', 'LEARNING_RATE=0.004', 'VALUE_LEARNING_RATE=0.001']
+    flags = [*tiny, 'LR_HALF_LIFE=1000', 'LR_FLOOR=0', 'LEARNING_RATE=0.004', 'VALUE_LEARNING_RATE=0.001']
     used, trainer = policy_learning_rates(flags, (0, 1000, 3000), monkeypatch)
     assert used == pytest.approx([0.004, 0.002, 0.0005])      # LEARNING_RATE * 2^(-steps / 1000)
     assert trainer.value_optimizer.param_groups[0]['lr'] == 0.001   # the baseline's stays

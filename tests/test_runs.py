@@ -745,7 +745,7 @@ def test_resume_goes_on_with_other_rates_and_says_so(tiny, tiny_model, tmp_path)
     assert result.returncode == 0, result.stderr
     [resumed] = [line for line in result.stdout.splitlines() if line.startswith('Resuming from')]
     assert "; flags not as it was trained: TRAINING_EPISODES=20 (the checkpoint's: 16), " in resumed
-    assert "LEARNING_RATE=0.001 (the checkpoint's: 0.00269)" in resumed
+    assert "LEARNING_RATE=0.001 (the checkpoint's: 0.00276)" in resumed
     assert "ADAM_BETA1=0.9 (the checkpoint's: 0.5)" in resumed
     resumed_run = torch.load(tiny_model, weights_only=True)
     assert [g['betas'] for g in resumed_run['optimizer']['param_groups']] == [(0.9, 0.999)]
