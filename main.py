@@ -115,7 +115,7 @@ PARAMS_PATH = 'params.pkl'    # tuned flags: written by FINETUNE, read by LOAD_P
 LOAD_PARAMS = False           # True: train with the tuned flags in PARAMS_PATH
 STORAGE = 'model/study-held.log'   # a path ending in .log: a journal file; or postgresql://user:pw@host/db
 STUDY_NAME = 'reinforce'      # the study's name in STORAGE (a rerun continues it)
-FINETUNE_STEPS = 600_000      # most env steps of training for each seed of a trial (to its stop)
+FINETUNE_STEPS = 1_000_000    # most env steps of training for each seed of a trial (to its stop)
 FINETUNE_SEEDS = 5            # training seeds per trial; its score is the mean over them
 FINETUNE_SEED = 100           # the trials' first training seed (apart from SEED=0..4)
 HEARTBEAT_SECONDS = 120.0     # a running trial silent this long lost its worker: run it again
@@ -125,8 +125,8 @@ FLAGS = command_line.flag_names(globals())
 
 # The variants: another ENV_ID or POLICY was measured with other values of some flags, written FLAG: (its
 # value above, the variant's). A variant sets a flag only while its line above holds the first value, so an
-# edit of yours always wins; a run prints what set each flag. The Gaussian and the CNN turn off four levers the
-# study tuned (LEVERS_OFF: one fit of V, Adam's beta_1, no clipping or decay), with their runs' batches.
+# edit of yours always wins; a run prints what set each flag. The Gaussian and the CNN turn off five flags the
+# studies tuned (LEVERS_OFF: one fit of V, Adam's beta_1, no clipping, decay or floor) and take their batches.
 LEVERS_OFF = {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'MAX_GRAD_NORM': (2.0, None),
               'LR_HALF_LIFE': (100_000, None), 'LR_FLOOR': (0.5, 0.0)}
 EIGHT_ENVS = {**LEVERS_OFF, 'GAMMA': (0.9971, 0.998), 'ENTROPY_COEF': (0.0421, 0.0483),
@@ -144,8 +144,8 @@ VARIANTS = {
         **FOUR_ENVS_HOLDING_4, 'ACTION_REPEAT': (8, 2), 'STOP_RETURN': (-99.5, 95.0), 'INIT_STD': (1.0, 0.5),
         'ENTROPY_COEF': (0.0421, 0.001), 'GAMMA': (0.9971, 0.9999), 'LEARNING_RATE': (2.76e-3, 5e-4),
         'CONFIRM_EPISODES': (1000, 500), 'EVAL_GIVE_UP': (True, False)},
-    # the LSTM: the default's hold, batches, entropy bonus and clipping, a stop at a confirmed -100;
-    # FOUR_ENVS_HOLDING_4's other values; a fifth of the default's rate, halving per 1M steps with no floor
+    # the LSTM: the default's hold, batches, entropy bonus and clipping, a stop at a confirmed -100; the
+    # gamma, V's rate and fit, beta_1 and average of FOUR_ENVS_HOLDING_4; a rate of 6e-4 halving per 1M, no floor
     ('POLICY', 'lstm'): {'VALUE_UPDATES': (2, 1), 'ADAM_BETA1': (0.5, 0.9), 'GAMMA': (0.9971, 0.9964),
                          'VALUE_LEARNING_RATE': (8.48e-3, 1.15e-3), 'POLICY_AVERAGE': (0.0251, 0.61),
                          'LEARNING_RATE': (2.76e-3, 6e-4), 'LR_HALF_LIFE': (100_000, 1_000_000),

@@ -230,7 +230,7 @@ def report_evaluation(trial, seed_index, value, env_steps, config):
     trial if it is behind, and beats the trial's heartbeat (see rerun_lost_trials). Nothing is
     handed over in a seed's first PRUNE_FROM of FINETUNE_STEPS: the points to go are the worst
     of six checks, which say little before a policy has had the time to hold (a quarter of
-    600,000 is 150,000 env steps: a run that holds from 100,000 on has shown it by then). Its step is
+    1,000,000 is 250,000 env steps: a run that holds from 100,000 on has shown it by then). Its step is
     the env steps after the trial's earlier seeds' FINETUNE_STEPS, rounded down to EVAL_INTERVAL
     so that trials of all batch sizes compare at one step. A trial's last evaluation can share its
     step with the one before it: Optuna keeps the first value and warns of the second, as it
