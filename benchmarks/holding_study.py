@@ -11,8 +11,10 @@ flag keeps its value (the defaults, or what the command line sets). For the held
 The study is main.py's own: its measure (the held crossing on the validation starts), training
 seeds, pruner, constraint (every seed stops at a confirmed STOP_RETURN within FINETUNE_STEPS),
 first trial (the flags as given) and storage; a second process with the same command is a second
-worker. FINETUNE_STEPS=1000000: a rate that halves early learns the last points slowly, and a
-study capped at 600,000 env steps would rule it out before it could stop. Its params file holds
+worker. FINETUNE_STEPS=1000000, main.py's own: a rate that halves early learns the last points
+slowly, and a study capped at 600,000 env steps (as the held studies ran) would rule it out
+before it could stop. The shipped journal ran with the first-crossing flags as given
+(benchmarks/README.md: Holding what it learns has its command). Its params file holds
 LR_FLOOR, which main.py's own study does not tune: measure its best with its flags on the command
 line (the last line of the study prints them), not with LOAD_PARAMS.
 """
